@@ -7,7 +7,7 @@ Prints:
 - the frame rate one receiver process sustains without loss: 1 s at each offered rate, counting
   what arrived and what the kernel dropped; for a bare receiver and for ``hil record`` (BLF),
 - and both against a 1 Mbit/s bus's maximum frame rates and frame times, computed by
-  :mod:`hil.bus_timing`.
+  :mod:`hil.transport.bus_timing`.
 
 Usage: ``python benchmarks/bench_bus.py [--bus loopback:NAME | socketcan:vcan0] [--quick]``.
 Without ``--bus`` it uses a fresh loopback channel.
@@ -29,8 +29,8 @@ from typing import Any
 import can
 import numpy as np
 
-from hil.bus import BusSpec, bus_kernel_drops, open_bus, run_bus_spec
-from hil.bus_timing import Frame, frame_bits, frame_duration, frame_length, max_frame_rate
+from hil.transport.bus import BusSpec, bus_kernel_drops, open_bus, run_bus_spec
+from hil.transport.bus_timing import Frame, frame_bits, frame_duration, frame_length, max_frame_rate
 
 __all__ = ["main"]
 
@@ -214,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     best = MBIT / unstuffed_bits
     worst = max_frame_rate(pdo, MBIT, worst_case=True)
     print(f"bus: {spec}   (python-can {can.__version__}, {os.cpu_count()} CPUs)")
-    print("1 Mbit/s wire, computed by hil.bus_timing:")
+    print("1 Mbit/s wire, computed by hil.transport.bus_timing:")
     print(
         f"  8-byte frame: {unstuffed_bits} bits without stuff bits .. {worst_len.total_bits} "
         f"worst case -> {best:,.0f} .. {worst:,.0f} frames/s"

@@ -19,9 +19,9 @@ import can
 import numpy as np
 
 from drives.trace import parse_frame, sdo_download
-from hil.config import load_scenario
+from hil.core.config import load_scenario
+from hil.processes.emulator import Emulator
 from plant_emulator.build import build_plant, initial_state
-from plant_emulator.emulator import Emulator
 
 REPO = Path(__file__).resolve().parent.parent
 PLANTS = {

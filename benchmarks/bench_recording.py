@@ -5,7 +5,8 @@ controller, the mechanism drawn every 5 ms of simulated time), from an offline t
 
 - ``entity by entity``: ``set_time`` then one ``log`` call per entity, every cycle, as a loop
   would log if it logged as it goes (this cost lands inside the loop);
-- ``columns, once``: :class:`~hil.recording.TruthLog` / :class:`~hil.recording.ControllerLog`
+- ``columns, once``: :class:`~hil.results.rerun_recording.TruthLog` /
+  :class:`~hil.results.rerun_recording.ControllerLog`
   sending the whole run with ``send_columns`` (after the loop: nothing inside it);
 - ``columns, batches of 250``: the same in batches of 250 cycles, as the live-viewer thread
   sends them (off the loop's thread).
@@ -38,9 +39,10 @@ from typing import Any
 
 import rerun as rr
 
-from hil.config import load_scenario
-from hil.drawing import drawing
-from hil.recording import (
+from hil.core.config import load_scenario
+from hil.processes.offline import run_variant
+from hil.results.drawing import drawing
+from hil.results.rerun_recording import (
     CYCLE,
     DRAW_PERIOD_S,
     SIM_TIME,
@@ -50,7 +52,6 @@ from hil.recording import (
     drive_names,
     start_rerun,
 )
-from hil.simulate import run_variant
 from plant_emulator.build import build_plant
 
 __all__ = ["main"]

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.errors import ConfigError
+from hil.core.errors import ConfigError
 from plant_emulator.mechanisms.base import FloatArray
 
 __all__ = [

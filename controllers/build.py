@@ -9,8 +9,8 @@ import numpy as np
 
 from controllers.base import Controller, PlantInfo, load_controller_class
 from controllers.estimator import FastKalmanVelocityEstimator, KalmanVelocityEstimator
-from hil.config import ControllerConfig, EstimatorConfig
-from hil.errors import ConfigError
+from hil.core.config import ControllerConfig, EstimatorConfig
+from hil.core.errors import ConfigError
 from plant_emulator.drive import ServoDrive
 from plant_emulator.plant import CoupledPlant
 

@@ -22,7 +22,7 @@ import scipy.linalg
 from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 
-from hil.errors import ConfigError
+from hil.core.errors import ConfigError
 from plant_emulator.mechanisms.base import FloatArray
 
 __all__ = ["FastKalmanVelocityEstimator", "FiniteDifference", "KalmanVelocityEstimator"]

@@ -46,7 +46,7 @@ import numpy as np
 from controllers.base import Commands, Controller, JointStates, PlantInfo
 from controllers.pid import PID, joint_tf, ultimate_gain, ziegler_nichols
 from controllers.reference import Reference, make_reference
-from hil.errors import ConfigError
+from hil.core.errors import ConfigError
 from plant_emulator.mechanisms.base import FloatArray
 from plant_emulator.plant import CoupledPlant
 

@@ -22,7 +22,7 @@ import numpy as np
 import scipy.linalg
 
 from controllers.base import Commands, Controller, JointStates, PlantInfo, wrap_angle
-from hil.errors import ConfigError, ModelError
+from hil.core.errors import ConfigError, ModelError
 from plant_emulator.mechanisms.base import FloatArray, Mechanism
 from plant_emulator.plant import CoupledPlant
 

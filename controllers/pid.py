@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil.errors import ConfigError, ModelError
+from hil.core.errors import ConfigError, ModelError
 from plant_emulator.plant import CoupledPlant
 
 __all__ = ["PID", "UltimateGain", "joint_tf", "ultimate_gain", "ziegler_nichols"]

@@ -15,7 +15,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from hil.errors import ConfigError, ModelError
+from hil.core.errors import ConfigError, ModelError
 from plant_emulator.mechanisms.base import FloatArray
 
 __all__ = [
@@ -85,8 +85,8 @@ class TipKinematics(Protocol):
     """What a tip path needs of a mechanism (e.g. :class:`~plant_emulator.mechanisms.Excavator`).
 
     ``tip_pose(q)`` gives the tip pose ``(x, y, ψ)`` (m, m, rad), ``inverse_tip(pose, q_guess)``
-    the joint angles for a pose (raising :class:`~hil.errors.ModelError` when out of reach),
-    ``check_workspace(q)`` raises :class:`~hil.errors.ModelError` outside the workspace.
+    the joint angles for a pose (raising :class:`~hil.core.errors.ModelError` when out of reach),
+    ``check_workspace(q)`` raises :class:`~hil.core.errors.ModelError` outside the workspace.
     """
 
     n: int

@@ -18,7 +18,7 @@ import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.patches import Arc, Rectangle
 
-from hil.errors import SingularityError
+from hil.core.errors import SingularityError
 from plant_emulator.mechanisms.excavator import (
     MOTOR_J,
     MOTOR_K_T,

@@ -18,15 +18,17 @@ from typing import Any
 
 import numpy as np
 
-from hil.config import Variant, load_scenario
-from hil.simulate import Trace, figures, run_variant
+from hil.core.config import Variant, load_scenario
+from hil.processes.offline import run_variant
+from hil.results.figures import figures
+from hil.results.rundir import Trace
 from plant_emulator.mechanisms import Excavator
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 
 
 def run_delayed(v: Variant, compensate: bool) -> tuple[Trace, Any]:
-    """``hil.simulate.run_variant`` with each command acting one period late."""
+    """``hil.processes.offline.run_variant`` with each command acting one period late."""
     return run_variant(v, pdo_delay=True, compensate=compensate)
 
 

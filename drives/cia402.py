@@ -31,7 +31,7 @@ from collections import deque
 from enum import IntEnum
 from typing import NamedTuple
 
-from hil.errors import ConfigError, ProtocolError
+from hil.core.errors import ConfigError, ProtocolError
 
 __all__ = [
     "COMMAND_CONTROLWORD",

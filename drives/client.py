@@ -63,7 +63,7 @@ from drives.cia402 import (
 from drives.codec import MAX_PDO_BITS, PdoCodec, PdoEntry
 from drives.nmt import BOOTUP_STATE, NmtCommand, NmtState, heartbeat_cob_id
 from drives.objects import DATA_TYPES
-from hil.errors import BusTimeoutError, ConfigError, ProtocolError
+from hil.core.errors import BusTimeoutError, ConfigError, ProtocolError
 
 __all__ = [
     "DEFAULT_DRIVE_RPDOS",

@@ -29,7 +29,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from drives.objects import DATA_TYPES, SIGNALS, DataType
-from hil.errors import ConfigError, ProtocolError
+from hil.core.errors import ConfigError, ProtocolError
 
 __all__ = ["MAX_PDO_BITS", "PdoCodec", "PdoEntry"]
 

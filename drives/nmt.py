@@ -6,6 +6,8 @@ from enum import IntEnum
 
 import can
 
+from drives import cob_ids
+
 __all__ = [
     "BOOTUP_STATE",
     "NMT_COB_ID",
@@ -17,7 +19,7 @@ __all__ = [
 ]
 
 #: COB-ID of NMT module control (master -> slaves): data ``[command, node_id]``, node 0 = all.
-NMT_COB_ID = 0x000
+NMT_COB_ID = cob_ids.NMT
 #: Heartbeat state byte of the boot-up message.
 BOOTUP_STATE = 0x00
 
@@ -43,7 +45,7 @@ class NmtCommand(IntEnum):
 
 def heartbeat_cob_id(node_id: int) -> int:
     """COB-ID of the heartbeat (and boot-up) of ``node_id``: 0x700 + id."""
-    return 0x700 + node_id
+    return cob_ids.heartbeat(node_id)
 
 
 def nmt_message(command: NmtCommand, node_id: int) -> can.Message:

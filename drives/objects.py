@@ -14,7 +14,7 @@ from pathlib import Path
 
 from canopen.objectdictionary import ObjectDictionary, import_od
 
-from hil.errors import ConfigError
+from hil.core.errors import ConfigError
 
 __all__ = [
     "DATA_TYPES",

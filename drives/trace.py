@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import can
 
-from hil.errors import ProtocolError
+from hil.core.errors import ProtocolError
 
 __all__ = [
     "emcy_frame",

@@ -1,11 +1,16 @@
-"""The CAN HIL bench: scenario config, bus selection, clocks, timing, supervision, reports.
+"""The CAN HIL bench, in floors that import one way (checked by import-linter in CI):
 
-Base modules (``errors``, ``config``, ``bus``, ``clock``, ``timing``, ``bus_timing``) are
-imported by ``drives``, ``plant_emulator`` and ``controllers``; the top modules (``cli``,
-``simulate``, the supervisor and the report) import those packages in turn, never the other way.
+- :mod:`hil.commands` and :mod:`hil.cli`: the ``hil`` command line;
+- :mod:`hil.processes`: emulator, controller, recorder, supervisor, clocks, the offline run;
+- :mod:`hil.results`: the run directory, figures, recordings, plots, report;
+- ``controllers`` (laws, estimator, the control cycle);
+- ``plant_emulator`` (physics), ``drives`` (the CANopen protocol), :mod:`hil.transport` (the bus);
+- :mod:`hil.core`: errors, configuration, specification.
+
+This module imports only :mod:`hil.core` (its errors, re-exported here).
 """
 
-from hil.errors import (
+from hil.core.errors import (
     BusError,
     BusTimeoutError,
     ConfigError,

@@ -12,7 +12,7 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-from hil.errors import HilError
+from hil.core.errors import HilError
 
 __all__ = ["COMMANDS", "main"]
 

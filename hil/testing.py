@@ -16,7 +16,7 @@ import canopen
 from canopen.profiles.p402 import BaseNode402
 
 from drives.objects import eds_path
-from hil.bus import BusSpec, socketcan_interfaces, socketcan_support
+from hil.transport.bus import BusSpec, socketcan_interfaces, socketcan_support
 
 __all__ = ["CYCLIC_MODES", "base_node_402", "boot", "remote_node", "socketcan_spec"]
 

@@ -6,8 +6,8 @@ import importlib
 
 import numpy as np
 
-from hil.config import DriveConfig, PlantConfig
-from hil.errors import ConfigError, ModelError
+from hil.core.config import DriveConfig, PlantConfig
+from hil.core.errors import ConfigError, ModelError
 from plant_emulator.drive import Drive, IdealTorqueDrive, ServoDrive
 from plant_emulator.mechanisms.base import FloatArray, Mechanism
 from plant_emulator.motor import ServoMotor

@@ -28,7 +28,7 @@ import math
 from dataclasses import dataclass, field
 from enum import Enum
 
-from hil.errors import ModelError
+from hil.core.errors import ModelError
 from plant_emulator.motor import ServoMotor
 from plant_emulator.params import check_positive
 

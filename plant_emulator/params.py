@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from hil.errors import ModelError
+from hil.core.errors import ModelError
 
 if TYPE_CHECKING:  # at run time the import would cycle: mechanisms/__init__ -> ... -> params
     from plant_emulator.mechanisms.base import FloatArray

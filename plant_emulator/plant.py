@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.errors import ModelError
+from hil.core.errors import ModelError
 from plant_emulator.drive import CommandMapping, Drive, ServoDrive
 from plant_emulator.mechanisms.base import FloatArray, Mechanism
 from plant_emulator.params import check_positive

@@ -18,7 +18,7 @@ from canopen.sdo import SdoAbortedError
 from drives.codec import MAX_PDO_BITS, PdoCodec, PdoEntry
 from drives.device._store import Key, ObjectStore
 from drives.objects import DATA_TYPES, SIGNALS
-from hil.errors import ConfigError
+from hil.core.errors import ConfigError
 
 __all__ = [
     "COB_EXTENDED",

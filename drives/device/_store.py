@@ -51,7 +51,7 @@ from canopen.sdo.constants import (
     TOGGLE_BIT,
 )
 
-from hil.errors import ConfigError
+from hil.core.errors import ConfigError
 
 __all__ = ["Key", "ObjectStore", "Value"]
 

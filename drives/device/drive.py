@@ -72,7 +72,7 @@ from drives.cia402 import (
 from drives.device._store import Key, Value
 from drives.device.node import CanopenNode
 from drives.process_image import Actuals, DriveCommand
-from hil.errors import ConfigError
+from hil.core.errors import ConfigError
 
 __all__ = ["APPLICATION_TAG_MAX", "SUPPORTED_MODES", "Cia402Drive"]
 

@@ -26,7 +26,7 @@ from canopen.sdo.constants import ABORT_LENGTH_TOO_HIGH, ABORT_VALUE_TOO_HIGH
 from drives.device._store import Key, Value
 from drives.device.node import CanopenNode
 from drives.process_image import EncoderActuals
-from hil.errors import ConfigError
+from hil.core.errors import ConfigError
 
 __all__ = ["Cia406Encoder"]
 

@@ -76,7 +76,7 @@ from drives.emcy import (
 )
 from drives.nmt import BOOTUP_STATE, NMT_COB_ID, NmtCommand, NmtState, heartbeat_cob_id
 from drives.objects import eds_path, load_object_dictionary
-from hil.errors import ConfigError
+from hil.core.errors import ConfigError
 
 __all__ = ["SYNC_TIMEOUT_FACTOR", "CanopenNode"]
 

@@ -10,9 +10,9 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from hil.bus import LOCKSTEP_POLL_US
-from hil.config import Scenario, Variant, default_scenario_path, load_scenario
-from hil.errors import ConfigError
+from hil.core.config import Scenario, Variant, default_scenario_path, load_scenario
+from hil.core.errors import ConfigError
+from hil.transport.bus import LOCKSTEP_POLL_US
 
 __all__ = [
     "add_recording_arguments",
@@ -114,7 +114,7 @@ def start_child(
 ) -> tuple[threading.Event, Scenario, Variant, Any]:
     """What every bus process does first: logging under its role, the stop signals, the scenario
     variant (with overrides) and the bus spec (``--bus`` or the default)."""
-    from hil.bus import BusSpec, default_bus_spec
+    from hil.transport.bus import BusSpec, default_bus_spec
 
     setup_logging(role)
     stop = install_stop_handlers()

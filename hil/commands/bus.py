@@ -6,7 +6,7 @@ import argparse
 import json
 from typing import Any
 
-from hil.bus import available_transports, default_bus_spec
+from hil.transport.bus import available_transports, default_bus_spec
 
 __all__ = ["register", "run"]
 

@@ -1,12 +1,103 @@
-"""``hil check SCENARIO.toml``: name every problem of a scenario, with its key."""
+"""``hil check``: validate a scenario without running it, and name every problem with its key.
+
+Beyond what loading checks (unknown keys, types, units' ranges, NaN), it builds every variant's
+plant and controller (so model parameters and controller parameters are checked too) and models the
+bus schedule of one SYNC cycle at the scenario's rate on a 1 Mbit/s wire: the SYNC, each drive's
+RPDO (4 bytes) and TPDO (8 bytes), each encoder's TPDO (4 bytes), plus heartbeats, with worst-case
+bit stuffing. A cycle that cannot fit its period is a problem; a worst-case mean over 80 % is
+noted (the report of a run gives the load of the frames actually sent).
+"""
 
 from __future__ import annotations
 
 import argparse
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-__all__ = ["register"]
+from hil.core.config import Scenario, Variant, load_scenario
+from hil.core.errors import HilError
+from hil.transport.bus_timing import Frame, QueuedFrame, frame_bits, schedule_cycle
+
+__all__ = ["CheckResult", "check_scenario", "cycle_frames", "register"]
+
+BITRATE = 1e6
+MEAN_LOAD_LIMIT_PCT = 80.0
+
+
+@dataclass
+class CheckResult:
+    path: Path
+    problems: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+def cycle_frames(n_drives: int, n_encoders: int) -> list[QueuedFrame]:
+    """One SYNC cycle of the bench's default PDO set, worst-case data (all ones)."""
+    frames = [QueuedFrame(Frame(0x080), "master")]
+    for k in range(n_drives):
+        nid = k + 1
+        frames.append(QueuedFrame(Frame(0x200 + nid, b"\xff" * 4), "master"))
+        frames.append(QueuedFrame(Frame(0x180 + nid, b"\xff" * 8), f"node {nid}"))
+    for e in range(n_encoders):
+        nid = n_drives + e + 1
+        frames.append(QueuedFrame(Frame(0x180 + nid, b"\xff" * 4), f"node {nid}"))
+    return frames
+
+
+def _check_variant(v: Variant, result: CheckResult) -> None:
+    from controllers.build import build_controller
+    from plant_emulator.build import build_plant
+
+    try:
+        plant = build_plant(v.plant)
+        build_controller(v.controller, plant)
+    except HilError as err:
+        result.problems.append(f"variant {v.name!r}: {err}")
+        return
+    n_act, n_pas = len(plant.mechanism.actuated), len(plant.mechanism.passive)
+    period = v.control.period_s
+    sched = schedule_cycle(
+        cycle_frames(n_act, n_pas), bitrate=BITRATE, period=period, worst_case=True
+    )
+    # heartbeats: every node and the master once per ~100 ms, staggered (at most two per cycle)
+    hb_bits = frame_bits(Frame(0x701, b"\x05"), worst_case=True)
+    nodes = n_act + n_pas + 1
+    mean_pct = 100 * (sched.bus_time + nodes * hb_bits / BITRATE * period / 0.1) / period
+    peak_pct = 100 * (sched.bus_time + 2 * hb_bits / BITRATE) / period
+    result.notes.append(
+        f"variant {v.name!r}: {len(cycle_frames(n_act, n_pas))} frames per SYNC cycle at "
+        f"{v.control.rate_hz:g} Hz, worst-case load {peak_pct:.1f} % of the period "
+        f"(mean {mean_pct:.1f} %) on a 1 Mbit/s wire"
+    )
+    if peak_pct > 100.0:
+        result.problems.append(
+            f"variant {v.name!r}: control.rate_hz = {v.control.rate_hz:g}: one SYNC cycle needs "
+            f"{peak_pct:.0f} % of its period on a 1 Mbit/s wire (worst-case stuffing, heartbeats)"
+        )
+    elif mean_pct > MEAN_LOAD_LIMIT_PCT:
+        result.notes.append(
+            f"variant {v.name!r}: with worst-case stuffing in every frame the mean load would be "
+            f"{mean_pct:.0f} % (> {MEAN_LOAD_LIMIT_PCT:.0f} %); a run's report gives the load of "
+            "the frames actually sent"
+        )
+
+
+def check_scenario(path: Path) -> CheckResult:
+    """Every problem of the scenario at ``path``, each naming its key."""
+    result = CheckResult(path)
+    try:
+        scenario: Scenario = load_scenario(path, collect=result.problems)
+    except HilError as err:
+        result.problems.append(str(err))
+        return result
+    for v in scenario.variants:
+        _check_variant(v, result)
+    return result
 
 
 def register(sub: Any, name: str, help_text: str) -> None:
@@ -16,8 +107,6 @@ def register(sub: Any, name: str, help_text: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.check import check_scenario
-
     status = 0
     for path in args.scenario:
         result = check_scenario(path)

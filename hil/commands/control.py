@@ -31,10 +31,10 @@ def register(sub: Any, name: str, help_text: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from controllers.process import ControllerProcess, NodeIds
-    from hil.bus import open_bus
+    from hil.processes.controller import ControllerProcess, NodeIds
+    from hil.processes.emulator import node_layout
+    from hil.transport.bus import open_bus
     from plant_emulator.build import build_mechanism
-    from plant_emulator.emulator import node_layout
 
     stop, scenario, variant, spec = start_child(args, "control")
     mech = build_mechanism(variant.plant)
@@ -70,12 +70,13 @@ def run(args: argparse.Namespace) -> int:
 
 
 class _Recording:
-    """The controller's rerun recording: its records as they come (see :mod:`hil.recording`)."""
+    """The controller's rerun recording: its records as they come
+    (see :mod:`hil.results.rerun_recording`)."""
 
     def __init__(self, args: argparse.Namespace, scenario: str, variant: Any, proc: Any) -> None:
         import numpy as np
 
-        from hil.recording import (
+        from hil.results.rerun_recording import (
             TIMING,
             BatchSender,
             ControllerLog,
@@ -117,7 +118,7 @@ class _Recording:
             self.sender.start()
 
     def close(self) -> None:
-        from hil.recording import close_recording
+        from hil.results.rerun_recording import close_recording
 
         try:
             self.sender.close()

@@ -16,14 +16,14 @@ from pathlib import Path
 from typing import Any
 
 from hil.commands._common import add_recording_arguments, add_scenario_arguments, start_child
-from hil.errors import ConfigError
-from hil.recorder import write_json_atomic
+from hil.core.errors import ConfigError
+from hil.results.rundir import write_json_atomic
 
 __all__ = ["register"]
 
 log = logging.getLogger("hil.emulate")
 
-#: = :data:`plant_emulator.emulator.SYNC_WATCHDOG_S` (not imported: ``hil --help`` stays light)
+#: = :data:`hil.processes.emulator.SYNC_WATCHDOG_S` (not imported: ``hil --help`` stays light)
 SYNC_WATCHDOG_S = 2.0
 
 
@@ -53,8 +53,8 @@ def register(sub: Any, name: str, help_text: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.bus import open_bus
-    from plant_emulator.emulator import Emulator
+    from hil.processes.emulator import Emulator
+    from hil.transport.bus import open_bus
 
     stop, scenario, variant, spec = start_child(args, "emulate")
     if not args.bitrate > 0:
@@ -139,12 +139,13 @@ def run(args: argparse.Namespace) -> int:
 
 
 class _Recording:
-    """The emulator's rerun recording: the truth rows as they come (see :mod:`hil.recording`)."""
+    """The emulator's rerun recording: the truth rows as they come
+    (see :mod:`hil.results.rerun_recording`)."""
 
     def __init__(self, args: argparse.Namespace, scenario: str, variant: Any, emu: Any) -> None:
         import numpy as np
 
-        from hil.recording import (
+        from hil.results.rerun_recording import (
             BatchSender,
             TruthLog,
             drive_names,
@@ -170,7 +171,7 @@ class _Recording:
             self.sender.start()
 
     def close(self, bus_load_pct: list[float]) -> None:
-        from hil.recording import close_recording
+        from hil.results.rerun_recording import close_recording
 
         try:
             self.sender.close()

@@ -8,8 +8,9 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from hil.bus import BusSpec, default_bus_spec
-from hil.recorder import record, sidecar_path
+from hil.processes.frames_recorder import record
+from hil.results.frames_log import sidecar_path
+from hil.transport.bus import BusSpec, default_bus_spec
 
 __all__ = ["register", "run"]
 

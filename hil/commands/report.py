@@ -44,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _read_json(path: Path) -> dict[str, Any] | None:
-    from hil.errors import ConfigError
+    from hil.core.errors import ConfigError
 
     try:
         data = json.loads(path.read_text())
@@ -59,7 +59,7 @@ def _read_json(path: Path) -> dict[str, Any] | None:
 
 def rebuild(run_dir: Path, *, scenario_path: Path | None = None) -> dict[str, Any]:
     """Rebuild the report (and plots) of the run in ``run_dir``; returns the report object."""
-    from hil.errors import ConfigError
+    from hil.core.errors import ConfigError
 
     if not run_dir.is_dir():
         raise ConfigError(f"{run_dir}: no such run directory")
@@ -76,8 +76,8 @@ def rebuild(run_dir: Path, *, scenario_path: Path | None = None) -> dict[str, An
 
 
 def _scenario(path: Any, override: Path | None, where: Path) -> Any:
-    from hil.config import load_scenario
-    from hil.errors import ConfigError
+    from hil.core.config import load_scenario
+    from hil.core.errors import ConfigError
 
     if override is not None:
         return load_scenario(override)
@@ -89,8 +89,8 @@ def _scenario(path: Any, override: Path | None, where: Path) -> Any:
 def _rebuild_bus_run(
     run_dir: Path, described: dict[str, Any], scenario_path: Path | None
 ) -> dict[str, Any]:
-    from hil.errors import ConfigError
-    from hil.report import build_report
+    from hil.core.errors import ConfigError
+    from hil.results.report import build_report
 
     path = described.get("scenario_path")
     given = described.get("scenario_path_given")
@@ -127,8 +127,9 @@ def _rebuild_offline(
     run_dir: Path, old: dict[str, Any], scenario_path: Path | None
 ) -> dict[str, Any]:
     from controllers.build import build_controller
-    from hil.report import load_trace
-    from hil.simulate import SCHEMA_VERSION, figures, write_run
+    from hil.results.figures import figures
+    from hil.results.offline_report import write_run
+    from hil.results.rundir import SCHEMA_VERSION, load_trace
     from plant_emulator.build import build_plant
 
     scenario = _scenario(old.get("scenario_path"), scenario_path, run_dir / "report.json")

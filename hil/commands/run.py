@@ -61,12 +61,13 @@ def register(sub: Any, name: str, help_text: str) -> None:
 def run(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from hil.bus import BusSpec, run_bus_spec
-    from hil.config import default_scenario_path
-    from hil.report import OFFLINE_TRACE, build_report
-    from hil.simulate import simulate
-    from hil.summary import format_run_summary
-    from hil.supervisor import RunPlan, Supervisor
+    from hil.core.config import default_scenario_path
+    from hil.processes.offline import simulate
+    from hil.processes.supervisor import RunPlan, Supervisor
+    from hil.results.report import build_report
+    from hil.results.rundir import OFFLINE_TRACE
+    from hil.results.summary import format_run_summary
+    from hil.transport.bus import BusSpec, run_bus_spec
 
     scenario, variant = select_variant(args)
     spec = run_bus_spec(BusSpec.parse(args.bus) if args.bus else None)
@@ -75,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     rid = None
     viewer_url = None
     if not args.no_recording:
-        from hil.recording import recording_id
+        from hil.results.rerun_recording import recording_id
 
         rid = recording_id(scenario.name, variant.name, args.mode)
         if args.viewer_url:
@@ -111,7 +112,9 @@ def run(args: argparse.Namespace) -> int:
     sup = Supervisor(plan, progress=not args.quiet and sys.stderr.isatty())
     # the report's plotting modules load while the run goes (this process only watches it), so
     # that the report is out sooner after the run ends
-    warm = threading.Thread(target=importlib.import_module, args=("hil.plots",), daemon=True)
+    warm = threading.Thread(
+        target=importlib.import_module, args=("hil.results.plots",), daemon=True
+    )
     warm.start()
     sup.run()
     warm.join()
@@ -147,7 +150,7 @@ def _record_offline(
 ) -> None:
     """The offline run's part of the run's recording, under ``/offline`` (not drawn)."""
     from controllers.build import build_controller
-    from hil.recording import close_recording, open_for_variant, record_trace
+    from hil.results.rerun_recording import close_recording, open_for_variant, record_trace
     from plant_emulator.build import build_plant
 
     law = build_controller(variant.controller, build_plant(variant.plant))
@@ -161,7 +164,7 @@ def _record_offline(
 def _spawn_viewer(port: int) -> str:
     """Start a rerun viewer listening on 127.0.0.1:``port`` (unless one listens there already)
     and return its URL. The viewer is the user's window: it outlives the run."""
-    from hil.recording import _listening, start_rerun
+    from hil.results.rerun_recording import _listening, start_rerun
 
     url = f"rerun+http://127.0.0.1:{port}/proxy"
     if not _listening(url):

@@ -35,9 +35,10 @@ def register(sub: Any, name: str, help_text: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.config import default_scenario_path, load_scenario
-    from hil.simulate import simulate, write_run
-    from hil.summary import format_summary
+    from hil.core.config import default_scenario_path, load_scenario
+    from hil.processes.offline import simulate
+    from hil.results.offline_report import write_run
+    from hil.results.summary import format_summary
 
     path = args.scenario or default_scenario_path()
     scenario = load_scenario(path)

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.errors import ModelError, SingularityError
+from hil.core.errors import ModelError, SingularityError
 from plant_emulator.mechanisms.base import FloatArray, Mechanism
 from plant_emulator.mechanisms.excavator_kinematics import (
     SINGULARITY_NAMES,

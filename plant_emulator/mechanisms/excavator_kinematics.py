@@ -52,7 +52,7 @@ Singularities (each measured by a sine, zero at the singularity):
   centre).
 
 The first two are assembly (forward) singularities: the model raises
-:class:`~hil.errors.SingularityError` within ``margin`` of them. All five bound the workspace.
+:class:`~hil.core.errors.SingularityError` within ``margin`` of them. All five bound the workspace.
 """
 
 from __future__ import annotations
@@ -62,7 +62,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil.errors import ModelError, SingularityError
+from hil.core.errors import ModelError, SingularityError
 from plant_emulator.mechanisms.base import FloatArray
 from plant_emulator.params import check_finite, check_positive
 
@@ -167,7 +167,7 @@ class ExcavatorLinkage:
     margin : float
         Stated singularity margin (rad): a configuration whose transmission angle at ``C`` (between
         couplers 2 and 3) or at ``F`` (between coupler 7 and the lug) is within ``margin`` of 0 or
-        π raises :class:`~hil.errors.SingularityError`.
+        π raises :class:`~hil.core.errors.SingularityError`.
 
     Raises
     ------

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from controllers.estimator import FiniteDifference, KalmanVelocityEstimator
-from hil.errors import ConfigError
+from hil.core.errors import ConfigError
 
 
 def test_kalman_beats_finite_differences_on_a_quantised_sine() -> None:

@@ -15,7 +15,7 @@ from controllers.fuzzy_pid import (
     memberships,
 )
 from controllers.pid import ultimate_gain, ziegler_nichols
-from hil.errors import ConfigError
+from hil.core.errors import ConfigError
 
 # Paper 000, Table 1, transcribed row by row (e from NB to PB; columns ec from NB to PB)
 TABLE1 = """

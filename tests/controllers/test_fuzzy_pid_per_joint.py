@@ -9,7 +9,7 @@ import pytest
 
 from controllers.base import JointStates, PlantInfo
 from controllers.fuzzy_pid import FuzzyPIDController, per_joint
-from hil.errors import ConfigError
+from hil.core.errors import ConfigError
 
 JOINTS = ("a", "b", "c")
 

@@ -7,7 +7,7 @@ import pytest
 
 from controllers.base import wrap_angle
 from controllers.lqr import PAPER_K, PAPER_Q, PAPER_R, gain, linearize
-from hil.errors import ConfigError
+from hil.core.errors import ConfigError
 from plant_emulator.drive import IdealTorqueDrive, ServoDrive
 from plant_emulator.mechanisms import Gymnast
 from plant_emulator.plant import CoupledPlant

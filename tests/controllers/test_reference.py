@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from controllers.reference import TipPathReference, make_reference, tip_path
-from hil.errors import ConfigError, ModelError
+from hil.core.errors import ConfigError, ModelError
 from plant_emulator.mechanisms import Excavator
 from plant_emulator.mechanisms.shaft import Shaft
 
@@ -137,7 +137,7 @@ def test_series_is_bit_identical_to_sample_by_sample(exc: Excavator) -> None:
     from types import SimpleNamespace
 
     from controllers.reference import Reference, StepReference, TableReference
-    from hil.references import reference_series
+    from hil.results.references import reference_series
 
     t = np.concatenate([np.linspace(-0.1, 0.8, 251), [0.0, 0.2, 0.6, 10.0]])
     step = StepReference(value=np.array([0.3, -0.7]), initial=np.array([0.1, 0.0]), t0=0.2)

@@ -4,11 +4,12 @@ ways of running emulated nodes on the device end of it.
 ``bus_pair`` is parametrised over :data:`BUS_FACTORIES`; adding a transport is one entry there:
 
 * ``virtual``: python-can's in-process bus (no latency; the fast unit-test path);
-* ``loopback``: the bench's own transport (:mod:`hil.loopback`), two sockets on a fresh channel,
-  every frame through the kernel's multicast path exactly as between two processes (the
-  cross-process tests of the emulator, ``tests/plant_emulator``, run the nodes in ``hil emulate``);
+* ``loopback``: the bench's own transport (:mod:`hil.transport.loopback`), two sockets on a
+  fresh channel, every frame through the kernel's multicast path exactly as between two
+  processes (the cross-process tests of the emulator, ``tests/hil/processes``, run the nodes
+  in ``hil emulate``);
 * ``socketcan``: ``vcan0``, skipped with the reason where this machine has no SocketCAN or no
-  vcan0 (``hil.bus.socketcan_support``).
+  vcan0 (``hil.transport.bus.socketcan_support``).
 
 Each factory yields a :class:`BusPair`.
 
@@ -33,8 +34,8 @@ import pytest
 
 from drives.device import CanopenNode
 from drives.trace import format_frame, parse_frame, sdo_download, sdo_upload
-from hil.bus import BusSpec, open_bus, run_bus_spec
 from hil.testing import socketcan_spec
+from hil.transport.bus import BusSpec, open_bus, run_bus_spec
 
 #: how long a frame may take to cross any transport before a test calls it lost (s)
 FRAME_TIMEOUT = 2.0

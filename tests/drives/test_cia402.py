@@ -23,7 +23,7 @@ from drives.cia402 import (
     state_from_statusword,
     supported_modes,
 )
-from hil.errors import ConfigError, ProtocolError
+from hil.core.errors import ConfigError, ProtocolError
 
 S = Cia402State
 

@@ -24,7 +24,7 @@ from drives.client import (
 from drives.device import Cia402Drive, Cia406Encoder
 from drives.nmt import NmtState
 from drives.process_image import Actuals, EncoderActuals
-from hil.errors import BusTimeoutError, ConfigError, ProtocolError
+from hil.core.errors import BusTimeoutError, ConfigError, ProtocolError
 
 DRIVE = 5
 ENCODER = 9

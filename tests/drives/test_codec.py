@@ -7,7 +7,7 @@ import struct
 import pytest
 
 from drives.codec import PdoCodec, PdoEntry
-from hil.errors import ConfigError, ProtocolError
+from hil.core.errors import ConfigError, ProtocolError
 
 
 def _codec(*names: str) -> PdoCodec:

@@ -10,7 +10,7 @@ from canopen.objectdictionary import ODArray, ODRecord, ODVariable, import_od
 
 import drives
 from drives.objects import DATA_TYPES, SIGNALS, eds_path, load_object_dictionary
-from hil.errors import ConfigError
+from hil.core.errors import ConfigError
 
 U8, U16, U32, I8, I16, I32 = 0x5, 0x6, 0x7, 0x2, 0x3, 0x4
 

@@ -11,10 +11,12 @@ import pytest
 from scipy.interpolate import PchipInterpolator
 
 from controllers.base import wrap_angle
-from hil.config import ControlConfig, MetricsConfig, load_scenario
-from hil.errors import ConfigError
-from hil.simulate import Trace, figures, run_variant, simulate
-from hil.summary import format_summary
+from hil.core.config import ControlConfig, MetricsConfig, load_scenario
+from hil.core.errors import ConfigError
+from hil.processes.offline import run_variant, simulate
+from hil.results.figures import figures
+from hil.results.rundir import Trace
+from hil.results.summary import format_summary
 from plant_emulator.mechanisms import Excavator
 
 SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"

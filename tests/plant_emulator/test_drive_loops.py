@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from hil.errors import ModelError
+from hil.core.errors import ModelError
 from plant_emulator.drive_loops import (
     LoopState,
     brake_target,

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from hil.errors import ModelError, SingularityError
+from hil.core.errors import ModelError, SingularityError
 from plant_emulator.mechanisms import Excavator as ExportedExcavator
 from plant_emulator.mechanisms.base import Mechanism
 from plant_emulator.mechanisms.excavator import (

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from hil.errors import ModelError, SingularityError
+from hil.core.errors import ModelError, SingularityError
 from plant_emulator.mechanisms.excavator import Excavator
 from plant_emulator.mechanisms.excavator_kinematics import ExcavatorLinkage
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from controllers.lqr import linearize
-from hil.errors import ModelError
+from hil.core.errors import ModelError
 from plant_emulator.drive import IdealTorqueDrive
 from plant_emulator.mechanisms import Gymnast
 from plant_emulator.plant import CoupledPlant

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.signal import ss2tf
 
-from hil.errors import ModelError
+from hil.core.errors import ModelError
 from plant_emulator.drive import CommandMapping, IdealTorqueDrive, ServoDrive
 from plant_emulator.mechanisms import Shaft
 from plant_emulator.motor import ServoMotor

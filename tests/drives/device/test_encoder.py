@@ -6,7 +6,7 @@ import pytest
 
 from drives.device import Cia406Encoder
 from drives.process_image import EncoderActuals
-from hil.errors import ConfigError
+from hil.core.errors import ConfigError
 
 ID = 9
 

@@ -14,7 +14,7 @@ from drives.nmt import NmtState
 from drives.objects import eds_path
 from drives.trace import emcy_frame as emcy
 from drives.trace import parse_frame, sdo_abort, sdo_download, sdo_upload
-from hil.errors import ConfigError
+from hil.core.errors import ConfigError
 
 ID = 5
 NAME = "CAN HIL bench emulated CiA 402 servo drive"

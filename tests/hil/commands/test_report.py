@@ -13,9 +13,10 @@ from typing import Any
 import pytest
 
 from hil.commands.report import rebuild
-from hil.config import load_scenario
-from hil.errors import ConfigError
-from hil.simulate import simulate, write_run
+from hil.core.config import load_scenario
+from hil.core.errors import ConfigError
+from hil.processes.offline import simulate
+from hil.results.offline_report import write_run
 
 REPO = Path(__file__).resolve().parents[3]
 SCENARIOS = REPO / "scenarios"

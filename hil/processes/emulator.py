@@ -1,0 +1,676 @@
+"""The plant emulator process: every node of a plant on one bus, coupled by one integrator.
+
+One process hosts the CiA 402 drives of the actuated joints (node ids 1..n_act in the order of
+``mechanism.actuated``) and a CiA 406 encoder for each passive joint (the next ids). Frames are
+read from the bus in one loop; the physics is advanced, the nodes are served, and nothing else
+runs in between, so the order of events is that of the frames. Every frame queued at the socket
+is served before the time-based services run, so a late wake-up of this process is never taken
+for a late frame of the master.
+
+Clocks
+------
+``lockstep``: simulated time, in whole periods. Each SYNC first advances the physics by exactly one
+period, then sets the nodes' clock to the new time and runs their services (heartbeats, timeouts,
+event timers), then delivers the SYNC; no wall clock is read, so the same frames in give the same
+frames out. Simulated time advances with every SYNC, also before the plant is released, so the
+heartbeats and timeouts of a SYNC-driven start-up run too. Only when the master has gone silent
+(no SYNC for ``sync_watchdog_s`` of wall time while a drive's power stage is on) does simulated
+time run on by itself, one period per step, never ahead of the wall time since the last SYNC:
+the drives then see the SYNC (and the master's heartbeat) stop, take their configured reactions
+(0x1029, 0x6007, 0x605E) at the configured simulated times, and brake; the run stops again once no
+power stage is on, or goes back to lockstep at the next SYNC.
+``realtime``: the monotonic clock. Before a SYNC is served the physics is integrated up to its
+arrival, so the SYNC samples the plant as it is at that instant; before any other frame, when
+more than ``plant.max_step`` has passed since the last integration (an RPDO acts at the next SYNC
+anyway; an SDO write or an event-driven RPDO takes effect within ``max_step``: a step per frame
+would cost the loop more than the physics itself). The nodes' services and the physics run every
+millisecond in between.
+
+In both, the plant is held at its initial position until every drive is in OPERATION ENABLED; the
+first SYNC after that is t = 0 (as a real rig is held by a fixture until its drives hold it).
+While held, the drives see it at rest (velocity and torque 0, so a stop completes at once); the
+scenario's initial velocity is the state at t = 0.
+
+Between SYNCs the drives apply their :class:`~drives.process_image.DriveCommand`: CST torques as
+they are, CSV/CSP through the drive's own loops (:mod:`plant_emulator.drive_loops`, tuned to the
+inertia each drive sees at the initial pose), evaluated at every physics sub-step, braking ramps
+likewise; a drive whose power stage is off applies nothing.
+
+Ground truth (true q, q̇, currents, joint torques) never goes on the bus: it is written beside the
+run (``truth.npz``) for scoring estimators and for recordings. It has one row per SYNC from t = 0
+(row k: SYNC k after the release, as the controller's cycle k sees it), then, while a power stage
+is on with no SYNC coming (lockstep: the watchdog runs time on; realtime: a drive has declared
+the SYNC lost), one row per period with ``synced`` False, so that the drives' reaction to a lost
+master is on record. Row k holds the state at its sample time, the
+joint torques that acted over the period before it, and ``powered``: which power stages are on
+for the period after it. The frames of each cycle are kept (identifier and
+data only) and, at the end, measured against the bus timing model: a warning names every cycle
+that would not have fitted its period on a real wire.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import partial
+from pathlib import Path
+from typing import Any, Literal
+
+import can
+import numpy as np
+
+from drives.cia402 import Cia402State, OperationMode
+from drives.device import Cia402Drive, Cia406Encoder
+from drives.process_image import Actuals, DriveCommand, EncoderActuals
+from hil.core.config import Variant
+from hil.core.errors import ConfigError
+from hil.processes.clock import RealtimeSettings, SimClock, realtime_settings, restore_settings
+from hil.transport.bus import LOCKSTEP_POLL_US, recv_polling
+from hil.transport.bus_load import CycleLoad, cycle_loads
+from plant_emulator.build import build_plant, initial_state
+from plant_emulator.drive import IdealTorqueDrive, ServoDrive
+from plant_emulator.drive_loops import (
+    LoopGains,
+    LoopState,
+    brake_target,
+    position_loop,
+    tuned_gains,
+    velocity_loop,
+)
+from plant_emulator.mechanisms.base import FloatArray
+
+__all__ = [
+    "ENCODER_RANGE_REVS",
+    "SYNC_WATCHDOG_S",
+    "Emulator",
+    "NodeLayout",
+    "drive_loop_gains",
+    "node_layout",
+]
+
+log = logging.getLogger("hil.emulate")
+
+Mode = Literal["realtime", "lockstep"]
+
+#: revolutions the emulated CiA 406 encoder counts before it wraps (0x6502)
+ENCODER_RANGE_REVS = 2048
+SYNC_COB_ID = 0x080
+#: lockstep: wall seconds without a SYNC, a power stage on, before simulated time runs by itself
+SYNC_WATCHDOG_S = 2.0
+#: realtime: how often the nodes' time-based services run (s)
+TICK_S = 1e-3
+
+
+@dataclass(frozen=True)
+class NodeLayout:
+    """Node ids of a plant on the bus: drives in actuated order, then the passive encoders."""
+
+    drives: tuple[int, ...]
+    encoders: tuple[int, ...]
+    master: int = 100
+
+
+def node_layout(n_act: int, n_passive: int) -> NodeLayout:
+    return NodeLayout(tuple(range(1, n_act + 1)), tuple(range(n_act + 1, n_act + n_passive + 1)))
+
+
+def drive_parameters(drive: ServoDrive | IdealTorqueDrive) -> dict[Any, Any]:
+    """Power-on values of a drive's scaling objects, as its data sheet would give them."""
+    if isinstance(drive, ServoDrive):
+        rated_mnm = round(drive.rated_torque * 1000)
+        rated_ma = round(drive.rated_current * 1000)
+        max_pm = round(drive.current_limit / drive.rated_current * 1000)
+        num, den = _ratio(drive.gear_ratio)
+        cpr = drive.encoder_cpr
+    else:
+        rated_mnm = round(drive.rated_torque * 1000)
+        rated_ma = 1000
+        max_pm = (
+            32767
+            if math.isinf(drive.torque_limit)
+            else round(drive.torque_limit / drive.rated_torque * 1000)
+        )
+        num, den = 1, 1
+        cpr = drive.encoder_cpr
+    return {
+        0x6075: rated_ma,
+        0x6076: rated_mnm,
+        0x6072: min(max_pm, 32767),
+        (0x608F, 1): cpr,
+        (0x608F, 2): 1,
+        (0x6091, 1): num,
+        (0x6091, 2): den,
+    }
+
+
+def encoder_parameters(cpr: int) -> dict[Any, Any]:
+    return {0x6501: cpr, 0x6502: ENCODER_RANGE_REVS, 0x6001: cpr, 0x6002: cpr * ENCODER_RANGE_REVS}
+
+
+def _ratio(x: float) -> tuple[int, int]:
+    from fractions import Fraction
+
+    f = Fraction(x).limit_denominator(1000)
+    return f.numerator, f.denominator
+
+
+def drive_loop_gains(
+    drive: ServoDrive | IdealTorqueDrive, joint_inertia: float, *, ideal_bandwidth: float = 100.0
+) -> LoopGains:
+    """The gains of a drive's own loops, as its auto-tuning would set them for its load.
+
+    Parameters
+    ----------
+    drive : ServoDrive or IdealTorqueDrive
+    joint_inertia : float
+        Inertia of the mechanism at the drive's joint at the initial pose, ``M_jj(q0)`` (kg·m²).
+    ideal_bandwidth : float
+        Velocity-loop crossover of an ideal torque drive (rad/s), which has no current loop.
+
+    Returns
+    -------
+    LoopGains
+        Motor side: the inertia is ``J + M_jj / N²`` (kg·m²); a servo drive's velocity loop
+        crosses over at a quarter of its current loop's pole ``(R_s + K_pi K_i) / L``.
+    """
+    if isinstance(drive, ServoDrive):
+        m = drive.motor
+        inertia = m.J + joint_inertia / drive.gear_ratio**2
+        bandwidth = 0.25 * m.loop_resistance / m.L
+    else:
+        inertia = joint_inertia
+        bandwidth = ideal_bandwidth
+    return tuned_gains(inertia, bandwidth)
+
+
+@dataclass
+class _Truth:
+    t: list[float] = field(default_factory=list)
+    x: list[FloatArray] = field(default_factory=list)
+    tau: list[FloatArray] = field(default_factory=list)
+    synced: list[bool] = field(default_factory=list)
+    powered: list[list[bool]] = field(default_factory=list)
+
+
+class Emulator:
+    """Host every node of a scenario variant's plant on ``bus``.
+
+    Parameters
+    ----------
+    variant : Variant
+        The scenario variant (plant, drives, rate).
+    bus : can.BusABC
+        The bus (the emulator does not receive its own frames).
+    mode : {"realtime", "lockstep"}
+    sync_watchdog_s : float
+        Lockstep only: wall seconds without a SYNC, while a drive's power stage is on, after which
+        the master is taken for gone and simulated time runs on by itself (see the module
+        docstring).
+    poll_us : float
+        Lockstep only: how long a wait for the next frame polls the bus before it sleeps (µs;
+        0 sleeps at once). Polling spares the wake-up latency of a sleeping process on every
+        frame exchange (see :func:`hil.transport.bus.recv_polling`).
+
+    Raises
+    ------
+    ConfigError
+        Unknown mode, a watchdog that is not a positive number, or a plant the scenario cannot
+        build.
+    """
+
+    def __init__(
+        self,
+        variant: Variant,
+        bus: can.BusABC,
+        mode: Mode = "lockstep",
+        *,
+        sync_watchdog_s: float = SYNC_WATCHDOG_S,
+        poll_us: float = LOCKSTEP_POLL_US,
+    ) -> None:
+        if mode not in ("realtime", "lockstep"):
+            raise ConfigError(f"mode (={mode!r}) must be 'realtime' or 'lockstep'")
+        if not (isinstance(sync_watchdog_s, (int, float)) and 0 < sync_watchdog_s < math.inf):
+            raise ConfigError(f"sync_watchdog_s (={sync_watchdog_s!r}) must be a number > 0")
+        self.variant = variant
+        self.bus = bus
+        self.mode: Mode = mode
+        self.sync_watchdog_s = float(sync_watchdog_s)
+        self.plant = build_plant(variant.plant)
+        self.plant.warm_up()  # the compiled step loaded now, not in the first SYNC
+        self.x = initial_state(self.plant, variant.plant)
+        self.period = variant.control.period_s
+        mech = self.plant.mechanism
+        self.layout = node_layout(len(mech.actuated), len(mech.passive))
+        self.sim = SimClock()
+        self.now: Callable[[], float] = self.sim if mode == "lockstep" else time.monotonic
+        self._t_phys = self.now()
+        self.released = False
+        self.t0: float | None = None
+        #: SYNCs served since the release (the cycle of the next truth row)
+        self.sync_count = 0
+        self.truth = _Truth()
+        self._cycle_frames: list[list[tuple[int, bytes, bool]]] = [[]]
+        self._ticks = 0  # lockstep: periods of simulated time so far (node time = ticks·period)
+        self._release_tick = 0
+        self._last_sync_wall: float | None = None  # monotonic time of the last SYNC served
+        self._free_ticks = 0  # lockstep: periods run by the watchdog since the last SYNC
+        #: lockstep: simulated time is running by itself (the master went silent)
+        self.free_running = False
+        self._last_row = 0.0  # realtime: plant time of the last truth row
+        #: wall seconds spent integrating, and the physics time they covered (s)
+        self.physics_s = 0.0
+        self.simulated_s = 0.0
+        self._loops = [LoopState() for _ in self.plant.drives]
+        inertia = np.diag(self.plant.mechanism.mass_matrix(self.x[: self.plant.n]))
+        gains = [
+            drive_loop_gains(d, float(inertia[j]))
+            for d, j in zip(self.plant.drives, mech.actuated, strict=True)
+        ]
+        self.drives: list[Cia402Drive] = []
+        for k, (nid, d) in enumerate(zip(self.layout.drives, self.plant.drives, strict=True)):
+            self.drives.append(
+                Cia402Drive(
+                    nid,
+                    clock=self.now,
+                    send=self._send,
+                    sample=partial(self._sample_drive, k),
+                    parameters=drive_parameters(d),
+                )
+            )
+        cpr = variant.plant.passive_encoder_cpr
+        self.encoders = [
+            Cia406Encoder(
+                nid,
+                clock=self.now,
+                send=self._send,
+                sample=partial(self._sample_encoder, j, cpr),
+                parameters=encoder_parameters(cpr),
+            )
+            for nid, j in zip(self.layout.encoders, mech.passive, strict=True)
+        ]
+        self.nodes = [*self.drives, *self.encoders]
+        self._u = np.zeros(len(self.plant.drives))  # torque commands applied in the last sub-step
+        self._pre: tuple[Any, ...] | None = None
+        self._burst: list[can.Message] | None = None
+        self._tau_of: FloatArray | None = None  # the state self._tau was computed for
+        self._tau = np.zeros(len(self.plant.drives))
+        self._tau_list: list[float] = self._tau.tolist()
+        self.pipeline = True
+        if not (isinstance(poll_us, (int, float)) and 0 <= poll_us <= 1e6):
+            raise ConfigError(f"poll_us (={poll_us!r}) must be in [0, 1e6] µs")
+        #: lockstep: poll for the master's next frame before sleeping
+        #: (hil.transport.bus.recv_polling)
+        self.poll_s = float(poll_us) * 1e-6
+        self.settings = RealtimeSettings()
+        # per drive, what sampling (_sample_drive) and commanding (_torque_cmd) need, as Python
+        # numbers: the joint's index in the state, its velocity's, the gear ratio, rad per motor
+        # increment, ...
+        n = self.plant.n
+        self._sampling: list[tuple[int, int, float, float, float, float, float]] = []
+        self._commanding: list[tuple[int, int, float, float, float, LoopGains]] = []
+        for k, (d, j) in enumerate(zip(self.plant.drives, mech.actuated, strict=True)):
+            gear, rad = float(d.gear_ratio), float(_motor_rad_per_inc(d))
+            gear_rated = float(d.gear_ratio * d.rated_torque)  # N·m at 1000 per mille, joint side
+            self._sampling.append(
+                (
+                    j,
+                    n + j,
+                    gear,
+                    rad,
+                    float(d.motor.K_T) if isinstance(d, ServoDrive) else 0.0,
+                    float(d.rated_current) if isinstance(d, ServoDrive) else 1.0,
+                    gear_rated,
+                )
+            )
+            # rated: motor side (N·m), as gear_rated / gear ratio
+            self._commanding.append((j, n + j, gear, rad, gear_rated / d.gear_ratio, gains[k]))
+        self._x_list_of: FloatArray | None = None
+        self._x_list: list[float] = []
+
+    # -- the plant, as the nodes see it ---------------------------------------------------------
+    def _sample_drive(self, k: int) -> Actuals:
+        j, jd, gear, rad, motor_kt, rated_current, gear_rated = self._sampling[k]
+        x = self._state_list()
+        q = x[j]
+        if not self.released:  # held by the fixture: at rest (the initial velocity is t = 0's)
+            qd = tau = 0.0
+        else:
+            qd = x[jd]
+            # a power stage that is off passes no current, even before the physics steps again
+            on = self.drives[k].command.enabled
+            tau = self._joint_torque_list()[k] if on else 0.0
+        motor_q, motor_qd = gear * q, gear * qd
+        current = tau / (gear * motor_kt) if motor_kt else 0.0
+        return Actuals(
+            position_inc=math.floor(motor_q / rad + 1e-9),
+            velocity_inc_s=round(motor_qd / rad),
+            torque_permille=_clip16(round(tau / gear_rated * 1000)),
+            current_permille=_clip16(round(current / rated_current * 1000)),
+        )
+
+    def _state_list(self) -> list[float]:
+        """The state as Python floats, converted once per state: the nodes' scalar arithmetic
+        on numpy scalars cost several times more (same IEEE results)."""
+        if self._x_list_of is not self.x:
+            self._x_list = self.x.tolist()
+            self._x_list_of = self.x
+        return self._x_list
+
+    def _joint_torque_list(self) -> list[float]:
+        """:meth:`_joint_torques` as Python floats."""
+        self._joint_torques()
+        return self._tau_list
+
+    def _joint_torques(self) -> FloatArray:
+        """Every drive's joint torque at the current state, computed once per state (the nodes
+        sample one after the other at each SYNC), with its Python floats."""
+        if self._tau_of is not self.x:
+            self._tau = self.plant.joint_torque(self.x, self._u)
+            self._tau_list = self._tau.tolist()
+            self._tau_of = self.x
+        return self._tau
+
+    def _sample_encoder(self, j: int, cpr: int) -> EncoderActuals:
+        return EncoderActuals(
+            position_inc=math.floor(self._state_list()[j] * cpr / (2 * math.pi) + 1e-9)
+        )
+
+    # -- drives -> physics ----------------------------------------------------------------------
+    def _torque_cmd(self, x: FloatArray, loops: list[LoopState], dt: float = 0.0) -> FloatArray:
+        """Joint torque command of every drive from its DriveCommand at state ``x`` (the drives'
+        loops in ``loops`` advanced by ``dt``)."""
+        out = np.zeros(len(self.drives))
+        xs = x.tolist()  # Python floats: the same IEEE results as numpy scalars, and faster
+        for k, node in enumerate(self.drives):
+            cmd: DriveCommand = node.command
+            if not cmd.enabled or not self.released:
+                loops[k] = LoopState()
+                continue
+            j, jd, gear, rad, rated, g = self._commanding[k]
+            tmax = cmd.max_torque_permille / 1000.0 * rated
+            theta = gear * xs[j]
+            omega = gear * xs[jd]
+            st = loops[k]
+            if cmd.stopping:
+                decel = cmd.deceleration_inc_s2 * rad
+                tau_m = velocity_loop(brake_target(omega, st, decel, dt), omega, st, g, tmax, dt)
+            elif cmd.mode == OperationMode.CYCLIC_SYNCHRONOUS_TORQUE:
+                st.ramp = None
+                tau_m = min(max(cmd.torque_permille / 1000.0 * rated, -tmax), tmax)
+            elif cmd.mode == OperationMode.CYCLIC_SYNCHRONOUS_VELOCITY:
+                st.ramp = None
+                tau_m = velocity_loop(cmd.velocity_inc_s * rad, omega, st, g, tmax, dt)
+            elif cmd.mode == OperationMode.CYCLIC_SYNCHRONOUS_POSITION:
+                st.ramp = None
+                w = position_loop(cmd.position_inc * rad, theta, g)
+                tau_m = velocity_loop(w, omega, st, g, tmax, dt)
+            else:
+                tau_m = 0.0
+            out[k] = gear * tau_m
+        return out
+
+    def _advance(
+        self, x: FloatArray, loops: list[LoopState], dt_total: float
+    ) -> tuple[FloatArray, FloatArray]:
+        """The physics ``dt_total`` seconds on from ``x`` under the drives' commands as they
+        are: returns the new state and the last sub-step's torques (``loops`` is updated)."""
+        steps = max(1, math.ceil(dt_total / self.plant.max_step - 1e-9))
+        h = dt_total / steps
+        u = self._u
+        powered = [d.command.enabled for d in self.drives]
+        for _ in range(steps):
+            u = self._torque_cmd(x, loops, h)
+            x = self.plant.step(x, u, h, powered)
+        return x, u
+
+    def _integrate_to(self, t: float) -> None:
+        """Advance the physics from its time to ``t`` (held at rest until released)."""
+        dt_total = t - self._t_phys
+        if dt_total <= 0:
+            return
+        self._t_phys = t
+        if not self.released:
+            return
+        t_cpu = time.perf_counter()
+        self.x, self._u = self._advance(self.x, self._loops, dt_total)
+        self.physics_s += time.perf_counter() - t_cpu
+        self.simulated_s += dt_total
+
+    @property
+    def physics_load(self) -> float:
+        """Wall time spent integrating per second of physics since the release (realtime needs
+        well below 1: the same process serves the bus)."""
+        return self.physics_s / self.simulated_s if self.simulated_s > 0 else 0.0
+
+    def _precompute(self, t_next: float) -> None:
+        """Lockstep: integrate the coming period now, while the controller computes.
+
+        The drives' commands for the period from SYNC k to SYNC k+1 are fixed once SYNC k has
+        been served (RPDOs received after it act from SYNC k+1), so the next period can be
+        integrated at once. It is used at ``t_next`` only if every drive's command is still the
+        one it was integrated with (an SDO write or a fault in between changes it: then the
+        period is integrated again from the state at SYNC k), so the results are those of
+        integrating at SYNC k+1, to the bit.
+        """
+        commands = tuple(d.command for d in self.drives)
+        loops = [LoopState(st.integral, st.ramp) for st in self._loops]  # deepcopy costs 30 µs
+        x, u = self._advance(self.x, loops, t_next - self._t_phys)
+        self._pre = (commands, t_next, x, u, loops)
+
+    def _take_precomputed(self, t: float) -> bool:
+        pre, self._pre = self._pre, None
+        if pre is None or not self.released:
+            return False
+        commands, t_pre, x, u, loops = pre
+        if t_pre != t or commands != tuple(d.command for d in self.drives):
+            return False
+        self.simulated_s += t - self._t_phys
+        self.x, self._u, self._loops, self._t_phys = x, u, loops, t
+        return True
+
+    # -- bus ------------------------------------------------------------------------------------
+    def _send(self, msg: can.Message) -> None:
+        self._cycle_frames[-1].append((msg.arbitration_id, bytes(msg.data), msg.is_extended_id))
+        if self._burst is not None:
+            self._burst.append(msg)
+        else:
+            self.bus.send(msg)
+
+    def _tick_period(self) -> float:
+        """Lockstep: advance simulated time by one period: physics, then the nodes' services."""
+        self._ticks += 1
+        t = self._ticks * self.period
+        if not self._take_precomputed(t):
+            self._integrate_to(t)
+        self.sim.set(t)
+        for node in self.nodes:
+            node.tick(t)
+        return t
+
+    def _powered(self) -> bool:
+        return any(d.command.enabled for d in self.drives)
+
+    def _record(self, t: float, *, synced: bool) -> None:
+        self.truth.t.append(t)
+        self.truth.x.append(self.x.copy())
+        self.truth.tau.append(self._joint_torques().copy())
+        self.truth.synced.append(synced)
+        self.truth.powered.append([d.command.enabled for d in self.drives])
+
+    def _on_sync(self, msg: can.Message) -> None:
+        if self.mode == "lockstep":
+            if self.free_running:
+                self.free_running = False
+                log.warning("SYNC again after the watchdog ran: back to lockstep")
+            self._tick_period()
+        else:
+            self._integrate_to(self.now())
+        self._last_sync_wall = time.monotonic()
+        self._free_ticks = 0
+        if not self.released and all(d.state == Cia402State.OPERATION_ENABLED for d in self.drives):
+            self.released = True
+            self.t0 = self.now()
+            self._release_tick = self._ticks
+            self.sync_count = 0
+            log.info("all drives enabled: t = 0 at this SYNC")
+        self._cycle_frames.append([(msg.arbitration_id, bytes(msg.data), msg.is_extended_id)])
+        # the nodes answer the SYNC in one burst, sent once all are done: the controller then
+        # wakes once for the cycle's TPDOs instead of once per node (same frames, same order)
+        self._burst = []
+        try:
+            for node in self.nodes:
+                node.handle(msg)
+        finally:
+            burst, self._burst = self._burst, None
+            for m in burst:
+                self.bus.send(m)
+        if self.released:
+            self._record(self._plant_time(), synced=True)
+            self.sync_count += 1
+            if self.mode == "lockstep" and self.pipeline:
+                self._precompute((self._ticks + 1) * self.period)
+
+    def _plant_time(self) -> float:
+        if self.mode == "lockstep":
+            return (self._ticks - self._release_tick) * self.period
+        assert self.t0 is not None
+        self._last_row = self.now() - self.t0
+        return self._last_row
+
+    def serve(self, msg: can.Message) -> None:
+        """Serve one received frame."""
+        if msg.is_error_frame:
+            return
+        if msg.arbitration_id == SYNC_COB_ID and not msg.is_extended_id and not msg.is_remote_frame:
+            self._on_sync(msg)
+            return
+        if self.mode == "realtime":
+            now = self.now()
+            if now - self._t_phys >= self.plant.max_step:  # a step per frame would cost the loop
+                self._integrate_to(now)
+        self._cycle_frames[-1].append((msg.arbitration_id, bytes(msg.data), msg.is_extended_id))
+        for node in self.nodes:
+            node.handle(msg)
+
+    def watchdog(self, wall: float, *, max_ticks: int = 100) -> bool:
+        """Lockstep: run simulated time on while the master is silent and a drive is powered.
+
+        Parameters
+        ----------
+        wall : float
+            ``time.monotonic()`` now.
+        max_ticks : int
+            At most this many periods per call (the caller serves the bus in between).
+
+        Returns
+        -------
+        bool
+            Whether more periods are due now (call again without waiting).
+        """
+        if not self.released or self._last_sync_wall is None:
+            return False
+        elapsed = wall - self._last_sync_wall
+        if not self.free_running:
+            if elapsed < self.sync_watchdog_s or not self._powered():
+                return False
+            self.free_running = True
+            log.warning(
+                "no SYNC for %.3g s with a power stage on: simulated time runs on from the last "
+                "SYNC (t = %.6g s) so the drives see the master gone",
+                elapsed,
+                self._plant_time(),
+            )
+        due = int(elapsed / self.period) - self._free_ticks
+        for _ in range(min(due, max_ticks)):
+            self._cycle_frames.append([])  # a period of its own on the wire, without a SYNC
+            self._tick_period()
+            self._free_ticks += 1
+            self._record(self._plant_time(), synced=False)
+            if not self._powered():
+                self.free_running = False
+                log.warning(
+                    "every power stage off at t = %.6g s: simulated time stops until the next SYNC",
+                    self._plant_time(),
+                )
+                return False
+        return due > max_ticks
+
+    def _realtime_tick(self, now: float) -> None:
+        self._integrate_to(now)
+        powered = self._powered()
+        for node in self.nodes:
+            node.tick(now)
+        if (
+            powered
+            and self.released
+            and self.t0 is not None
+            and any("com:sync" in d.active_errors for d in self.drives)
+            and (now - self.t0 - self._last_row >= self.period or not self._powered())
+        ):  # the drives declared the SYNC lost, a power stage was on: keep the truth of it,
+            # one row a period and the row where the last power stage went off
+            self._record(self._plant_time(), synced=False)
+
+    def run(self, stop: threading.Event, *, on_ready: Callable[[], None] | None = None) -> None:
+        """Serve the bus until ``stop`` is set."""
+        for node in self.nodes:
+            node.tick(self.now())  # boot-up messages
+        if self.mode == "realtime":  # a real drive answers a SYNC within microseconds
+            self.settings = realtime_settings(priority=49)
+        try:
+            if on_ready is not None:
+                on_ready()
+            lockstep = self.mode == "lockstep"
+            last_tick = self.now()
+            behind = False
+            while not stop.is_set():
+                if lockstep:
+                    timeout = 0.0 if behind else 0.05
+                else:  # wake for the next frame, or for the next tick of the services
+                    timeout = max(0.0, last_tick + TICK_S - self.now())
+                msg = recv_polling(self.bus, timeout, self.poll_s if lockstep else 0.0)
+                while msg is not None:  # everything queued, before any time-based service
+                    self.serve(msg)
+                    msg = self.bus.recv(timeout=0.0)
+                if lockstep:
+                    behind = self.watchdog(time.monotonic())
+                else:
+                    now = self.now()
+                    if now - last_tick >= TICK_S:
+                        self._realtime_tick(now)
+                        last_tick = now
+        finally:  # undo what realtime_settings changed (SCHED_FIFO, a frozen collector)
+            restore_settings(self.settings)
+
+    # -- results --------------------------------------------------------------------------------
+    def bus_loads(self, bitrate: float = 1e6) -> list[CycleLoad]:
+        """Modelled wire time of the frames of each SYNC cycle from the first SYNC on (then of
+        each period the lockstep watchdog ran); what came before the first SYNC is start-up."""
+        # the last cycle has no SYNC to close it (shutdown): left out, as in hil.transport.bus_load
+        return cycle_loads(self._cycle_frames[1:-1], bitrate=bitrate, period=self.period)
+
+    def write_truth(self, path: Path) -> None:
+        n = self.plant.n
+        xs = np.array(self.truth.x) if self.truth.x else np.zeros((0, self.plant.n_state))
+        np.savez_compressed(
+            path,
+            t=np.array(self.truth.t),
+            q=xs[:, :n],
+            qd=xs[:, n : 2 * n],
+            current=xs[:, 2 * n :],
+            tau=np.array(self.truth.tau) if self.truth.tau else np.zeros((0, len(self.drives))),
+            synced=np.array(self.truth.synced, dtype=bool),
+            powered=np.array(self.truth.powered, dtype=bool).reshape(-1, len(self.drives)),
+            joint_names=np.array(self.plant.mechanism.joint_names),
+        )
+
+
+def _motor_rad_per_inc(d: ServoDrive | IdealTorqueDrive) -> float:
+    return 2.0 * math.pi / d.encoder_cpr
+
+
+def _clip16(v: int) -> int:
+    return max(-32768, min(32767, v))

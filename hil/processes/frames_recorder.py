@@ -1,0 +1,215 @@
+"""The recorder: every frame on a bus into a BLF or ASC log, flushed as it goes.
+
+:func:`record` is the main of the recorder process (``hil record`` calls it; a supervisor can run
+it in a child process). It writes through python-can's writers, so the log opens in
+:class:`can.LogReader`, ``python -m can.player`` and Vector tools.
+
+Clocks. Each frame's timestamp in the log is its kernel receive time on the wall clock
+(``SO_TIMESTAMPNS``, CLOCK_REALTIME; SocketCAN stamps the same way). Beside the log, a sidecar
+``<log>.json`` (:class:`RecorderSummary`) holds ``wall_minus_monotonic`` sampled at start and at
+end, so that a frame's monotonic receive time is ``timestamp - wall_minus_monotonic`` (the
+controller and the emulator time their cycles on ``time.monotonic()``, which is one clock for all
+processes of a host). Should the wall clock be stepped during a run, the two samples differ and
+``clock_stepped`` says so.
+
+Nothing kept silently. The sidecar is rewritten about once a second and at the end; it counts the
+frames written and what could not be kept: ``kernel_drops`` (frames the kernel dropped on the
+recorder's socket because its receive buffer was full: ``SO_MEMINFO``, on loopback and SocketCAN
+alike) and, on loopback, ``sequence_gaps`` (frames of a sender that never reached the recorder).
+The same summary goes into the log itself at the end (an ASC event line that readers skip, a
+BLF global marker).
+
+Killed runs. ASC is written line-buffered (each frame reaches the OS as a whole line at once);
+BLF, whose frames go in compressed containers, is flushed every ``flush_interval`` s, and its file
+header (object count, start time) is rewritten then. A recorder killed with SIGKILL thus leaves a
+log that reads back, absolute times included, to the last flushed frame (at most
+``flush_interval`` s of BLF frames are lost) and a sidecar that says ``complete: false``.
+
+Ready signal. Once the bus is open (the socket hears the bus) ``ready_file`` is written (JSON with
+the pid, the bus and the log path, created atomically), so a supervisor can wait for it before
+letting frames flow.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import can
+
+from hil.core.errors import BusError, ConfigError
+from hil.results.frames_log import LOG_SUFFIXES, RecorderSummary, open_writer, sidecar_path
+from hil.results.rundir import write_json_atomic
+from hil.transport.bus import BusSpec, bus_kernel_drops, open_bus
+from hil.transport.loopback import LoopbackBus
+
+__all__ = ["record"]
+
+_SIDECAR_EVERY = 1.0
+#: how long the recorder sleeps when the socket is empty (s)
+POLL_S = 0.004
+_DRAIN_LIMIT = 0.5
+
+
+def record(
+    spec: BusSpec,
+    path: Path | str,
+    *,
+    stop: threading.Event | None = None,
+    ready_file: Path | str | None = None,
+    flush_interval: float = 0.1,
+    receive_buffer: int | None = None,
+    on_ready: Callable[[], None] | None = None,
+) -> RecorderSummary:
+    """Record every frame on ``spec`` into ``path`` until ``stop`` is set.
+
+    Parameters
+    ----------
+    spec : BusSpec
+        The bus to listen on.
+    path : Path or str
+        The log, ``.blf`` or ``.asc`` (its folder must exist); a sidecar ``<path>.json`` is
+        written beside it.
+    stop : threading.Event, optional
+        Set it to end the recording (``hil record`` sets it on SIGINT/SIGTERM). Without one the
+        recorder runs until the process is killed.
+    ready_file : Path or str, optional
+        Written once the bus is open, before the first frame is awaited.
+    flush_interval : float
+        Longest time a received BLF frame waits in memory before it goes to the OS, s, in
+        [0.001, 10] (ASC frames go at once).
+    receive_buffer : int, optional
+        Socket receive buffer to ask for, bytes (default: :func:`hil.transport.bus.open_bus`'s).
+    on_ready : callable, optional
+        Called once the bus is open (after ``ready_file`` is written).
+
+    Returns
+    -------
+    RecorderSummary
+        Also written to the sidecar, with ``complete=True``.
+
+    Raises
+    ------
+    ConfigError
+        Unsupported log format, missing folder or bad ``flush_interval``.
+    BusError
+        The bus could not be opened or failed while recording (the log is closed readable and the
+        sidecar carries the error).
+    """
+    path = Path(path)
+    if not 0.001 <= flush_interval <= 10.0:
+        raise ConfigError(f"recorder flush_interval (={flush_interval}) must be in [0.001, 10] s")
+    if path.suffix.lower() not in LOG_SUFFIXES:
+        open_writer(path)  # raises the ConfigError naming the format
+    if not path.parent.is_dir():
+        raise ConfigError(f"recorder log {str(path)!r}: folder {str(path.parent)!r} does not exist")
+    stop = threading.Event() if stop is None else stop
+    kwargs: dict[str, Any] = {} if receive_buffer is None else {"receive_buffer": receive_buffer}
+    bus = open_bus(spec, **kwargs)
+    wall0, mono0 = time.time(), time.monotonic()
+    summary = RecorderSummary(
+        bus=str(spec),
+        log=str(path),
+        frames=0,
+        kernel_drops=bus_kernel_drops(bus),
+        sequence_gaps=0 if isinstance(bus, LoopbackBus) else None,
+        wall_start=wall0,
+        monotonic_start=mono0,
+        wall_minus_monotonic_start=wall0 - mono0,
+        wall_minus_monotonic_end=wall0 - mono0,
+        first_frame=None,
+        last_frame=None,
+        duration=0.0,
+        complete=False,
+    )
+    side = sidecar_path(path)
+    frames = 0
+    first: float | None = None
+    last: float | None = None
+    error: str | None = None
+    stopped = False
+
+    def current(complete: bool) -> RecorderSummary:
+        wall, mono = time.time(), time.monotonic()
+        return replace(
+            summary,
+            frames=frames,
+            kernel_drops=bus_kernel_drops(bus),
+            sequence_gaps=bus.stats.sequence_gaps if isinstance(bus, LoopbackBus) else None,
+            wall_minus_monotonic_end=wall - mono,
+            first_frame=first,
+            last_frame=last,
+            duration=mono - mono0,
+            complete=complete,
+            error=error,
+        )
+
+    try:
+        writer = open_writer(path)
+    except BaseException:
+        bus.shutdown()
+        raise
+    try:
+        writer.flush()  # the file header reaches the OS before anything else
+        write_json_atomic(side, summary.to_dict())
+        if ready_file is not None:
+            write_json_atomic(
+                Path(ready_file), {"pid": os.getpid(), "bus": str(spec), "log": str(path)}
+            )
+        if on_ready is not None:
+            on_ready()
+        poll_s = min(flush_interval, POLL_S)
+        next_flush = time.monotonic() + flush_interval
+        next_sidecar = time.monotonic() + _SIDECAR_EVERY
+        pending = False
+        drain_until: float | None = None
+        while True:
+            if drain_until is None and stop.is_set():
+                drain_until = time.monotonic() + _DRAIN_LIMIT
+            msg = bus.recv(0.0)
+            if msg is None and drain_until is None:
+                # Empty: sleep instead of blocking on the socket, so the recorder wakes a few
+                # hundred times a second, not once a frame, and leaves the CPU to the emulator
+                # and the controller (a lockstep cycle is a ping-pong between those two). Frames
+                # wait in the kernel's receive buffer, stamped on arrival (SO_TIMESTAMPNS): the
+                # log's times do not depend on when they are read.
+                time.sleep(poll_s)
+                msg = bus.recv(0.0)
+            if msg is not None:
+                msg.channel = None
+                writer.on_message_received(msg)
+                frames += 1
+                last = msg.timestamp
+                if first is None:
+                    first = last
+                pending = True
+            elif drain_until is not None:
+                break
+            now = time.monotonic()
+            if drain_until is not None and now >= drain_until:
+                break
+            if pending and now >= next_flush:
+                writer.flush()
+                pending = False
+                next_flush = now + flush_interval
+            if now >= next_sidecar:
+                write_json_atomic(side, current(False).to_dict())
+                next_sidecar = now + _SIDECAR_EVERY
+        stopped = True
+    except can.CanError as err:
+        error = f"bus {spec} failed while recording: {err}"
+        raise BusError(error) from err
+    finally:
+        final = current(stopped)
+        with contextlib.suppress(Exception):
+            writer.log_event(final.describe(), time.time())
+        writer.stop()
+        bus.shutdown()
+        write_json_atomic(side, final.to_dict())
+    return final

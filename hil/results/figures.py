@@ -1,0 +1,146 @@
+"""The figures of a run: metrics and estimator records from its :class:`~hil.results.rundir.Trace`.
+
+Metrics records by ``[metrics] kind``: ``"step"`` (one per controlled joint), ``"balance"``, and
+``"tracking"`` (:func:`tip_tracking`: the tool tip of a mechanism such as the excavator against the
+tip path its controller follows). Figures are computed from what the controller measured
+(quantised positions, estimated velocities), for offline and bus runs alike, so the two compare
+like for like; the true states beside them score the estimator.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from controllers.base import wrap_angle
+from controllers.reference import StepReference
+from hil.core.config import Variant
+from hil.core.errors import ConfigError
+from hil.results.metrics import balance_figures, step_figures
+from hil.results.rundir import Trace
+from plant_emulator.build import build_plant
+from plant_emulator.mechanisms.base import FloatArray
+from plant_emulator.plant import CoupledPlant
+
+__all__ = ["figures", "rms", "scalings", "tip_tracking"]
+
+
+def scalings(plant: CoupledPlant, passive_cpr: int) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Rad per increment per coordinate; per drive N·m per per mille and N·rated torque."""
+    mech = plant.mechanism
+    res = np.full(mech.n, 2.0 * np.pi / passive_cpr)
+    nm_per_pm = np.empty(len(plant.drives))
+    for k, (j, d) in enumerate(zip(mech.actuated, plant.drives, strict=True)):
+        res[j] = d.joint_rad_per_count
+        rated = d.rated_torque
+        nm_per_pm[k] = d.gear_ratio * rated / 1000.0
+    return res, nm_per_pm, nm_per_pm * 1000.0
+
+
+def tip_tracking(mechanism: Any, reference: Any, t: FloatArray, q: FloatArray) -> dict[str, float]:
+    """Tip tracking figures of joint positions ``q`` (rad, shape (m, n)) at times ``t`` (s).
+
+    The tip pose of each sample, ``mechanism.tip_pose(q)`` = ``(x, y, ψ)`` (m, m, rad), is
+    compared with the path's ``reference.pose(t)``: the position error is the distance
+    ``‖(x, y) − (x_r, y_r)‖`` (m), the angle error ``wrap(ψ − ψ_r)`` (rad); RMS and largest
+    magnitude over all samples.
+    """
+    want = np.asarray(reference.pose(t), dtype=float)
+    got = np.array([mechanism.tip_pose(qk) for qk in q])
+    dist = np.hypot(got[:, 0] - want[:, 0], got[:, 1] - want[:, 1])
+    ang = np.abs(wrap_angle(got[:, 2] - want[:, 2]))
+    return {
+        "rms_error_m": float(np.sqrt(np.mean(dist**2))),
+        "max_error_m": float(np.max(dist)),
+        "rms_angle_error_rad": float(np.sqrt(np.mean(ang**2))),
+        "max_angle_error_rad": float(np.max(ang)),
+    }
+
+
+def figures(
+    v: Variant, tr: Trace, controller: Any
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """The ``metrics`` and ``estimator`` records of one variant's trace."""
+    plant = build_plant(v.plant)
+    mech = plant.mechanism
+    metrics: list[dict[str, Any]] = []
+    base = {"variant": v.name, **v.labels}
+    if v.metrics.kind == "step":
+        ref = getattr(controller, "reference", None)
+        joints = getattr(controller, "joints", list(mech.actuated))
+        names = v.metrics.joints or tuple(mech.joint_names[j] for j in joints)
+        r = ref(tr.t[-1]) if ref is not None else np.zeros(len(joints))
+        r0 = ref.initial if isinstance(ref, StepReference) else tr.q_meas[0, joints]
+        for name in names:
+            j = mech.joint_names.index(name)
+            k = list(joints).index(j)
+            sfig = step_figures(
+                tr.t,
+                tr.q_meas[:, j],
+                float(tr.q_meas[0, j] if ref is None else r0[k]),
+                float(r[k]),
+                v.metrics.settle_band,
+            )
+            metrics.append(
+                {
+                    "kind": "step",
+                    "controller": v.labels.get("controller", controller.name),
+                    **base,
+                    "joint": name,
+                    "quantity": "position",
+                    "reference": float(r[k]),
+                    **sfig.as_dict(),
+                }
+            )
+    elif v.metrics.kind == "balance":
+        q_eq = getattr(controller, "q_eq", mech.home)
+        err = wrap_angle(tr.q_meas - q_eq)
+        fig = balance_figures(
+            tr.t, err, tr.v_kf, tr.tau_cmd, v.metrics.angle_tol, v.metrics.speed_tol
+        )
+        drives = "ideal" if not plant.servo else "servo"
+        metrics.append(
+            {
+                "kind": "balance",
+                **base,
+                "drives": v.labels.get("drives", drives),
+                "gain": v.labels.get("gain", getattr(controller, "gain_name", "design")),
+                **fig.as_dict(),
+            }
+        )
+    elif v.metrics.kind == "tracking":
+        ref = getattr(controller, "reference", None)
+        if not (hasattr(ref, "pose") and hasattr(mech, "tip_pose")):
+            raise ConfigError(
+                f"variant {v.name!r}: metrics.kind = 'tracking' needs a mechanism with a tool tip "
+                "and a controller following a tip path (reference.kind = 'tip_path')"
+            )
+        metrics.append(
+            {
+                "kind": "tracking",
+                "controller": v.labels.get("controller", controller.name),
+                **base,
+                "quantity": "tip",
+                **tip_tracking(mech, ref, tr.t, tr.q_meas),
+            }
+        )
+    res, _, _ = scalings(plant, v.plant.passive_encoder_cpr)
+    est = []
+    for j, name in enumerate(mech.joint_names):
+        est.append(
+            {
+                "variant": v.name,
+                "joint": name,
+                "resolution_rad": float(res[j]),
+                "kalman_rms_rad_s": rms(tr.v_kf[:, j] - tr.qd_true[:, j]),
+                "finite_difference_rms_rad_s": rms(tr.v_fd[:, j] - tr.qd_true[:, j]),
+            }
+        )
+    return metrics, est
+
+
+def rms(err: FloatArray) -> float | None:
+    """RMS over the samples where the truth is known (a bus run's truth can be shorter)."""
+    e = err[np.isfinite(err)]
+    return float(np.sqrt(np.mean(e**2))) if e.size else None

@@ -1,0 +1,204 @@
+"""The frames log (``frames.blf`` or ``.asc``) and its sidecar ``<log>.json``: writer and reader.
+
+Written by the recorder process (:mod:`hil.processes.frames_recorder`) through python-can's
+writers, made flushable as they go (:class:`FlushingBLFWriter`, :class:`AscFlushWriter`), so the
+log opens in :class:`can.LogReader`, ``python -m can.player`` and Vector tools, and a killed
+recorder leaves a log that reads back. The sidecar (:class:`RecorderSummary`) says what the log
+holds and what it lost. :func:`frames_summary` reads a log back for the report: frame counts and
+the modelled bus load of each SYNC cycle.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+
+from drives import cob_ids
+from hil.core.errors import ConfigError
+from hil.transport.bus_load import cycle_loads, frames_by_cycle
+
+__all__ = [
+    "LOG_SUFFIXES",
+    "AscFlushWriter",
+    "FlushingBLFWriter",
+    "RecorderSummary",
+    "frames_summary",
+    "open_writer",
+    "sidecar_path",
+]
+
+#: Log formats the recorder writes (python-can writers that can be flushed as they go).
+LOG_SUFFIXES = (".blf", ".asc")
+
+
+@dataclass(frozen=True)
+class RecorderSummary:
+    """What a recording holds and what it lost; also the sidecar ``<log>.json``.
+
+    Attributes
+    ----------
+    bus : str
+        The bus recorded (``INTERFACE:CHANNEL``).
+    log : str
+        The log file.
+    frames : int
+        Frames written to the log.
+    kernel_drops : int or None
+        Frames the kernel dropped on the recorder's socket (None where the kernel does not say).
+    sequence_gaps : int or None
+        Loopback only: frames that senders sent and the recorder never got.
+    wall_start, monotonic_start : float
+        ``time.time()`` and ``time.monotonic()`` when the recorder started, s.
+    wall_minus_monotonic_start, wall_minus_monotonic_end : float
+        The offset between the two clocks at start and at the last update, s: a frame's monotonic
+        receive time is its log timestamp minus this offset.
+    first_frame, last_frame : float or None
+        Wall-clock receive times of the first and last frame, s (full precision; the ASC header
+        keeps milliseconds only).
+    duration : float
+        Recording time so far, s.
+    complete : bool
+        False while recording and if the recorder died; True once it stopped cleanly.
+    error : str or None
+        Why the recorder stopped, if not asked to.
+    """
+
+    bus: str
+    log: str
+    frames: int
+    kernel_drops: int | None
+    sequence_gaps: int | None
+    wall_start: float
+    monotonic_start: float
+    wall_minus_monotonic_start: float
+    wall_minus_monotonic_end: float
+    first_frame: float | None
+    last_frame: float | None
+    duration: float
+    complete: bool
+    error: str | None = None
+
+    @property
+    def lost(self) -> int:
+        """Frames on the bus that are not in the log, as far as the counters know.
+
+        The larger of the two counts: on loopback a frame the kernel dropped also leaves a gap in
+        its sender's sequence numbers.
+        """
+        return max(self.kernel_drops or 0, self.sequence_gaps or 0)
+
+    @property
+    def clock_stepped(self) -> bool:
+        """Whether the wall clock moved against the monotonic clock by more than 1 ms."""
+        return abs(self.wall_minus_monotonic_end - self.wall_minus_monotonic_start) > 1e-3
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form (the sidecar's content)."""
+        out = asdict(self)
+        out["lost"] = self.lost
+        out["clock_stepped"] = self.clock_stepped
+        return out
+
+    def describe(self) -> str:
+        """One line for humans and for the log's own summary entry."""
+        drops = "unknown" if self.kernel_drops is None else str(self.kernel_drops)
+        text = f"hil recorder: {self.frames} frames from {self.bus}; kernel drops {drops}"
+        if self.sequence_gaps is not None:
+            text += f"; sequence gaps {self.sequence_gaps}"
+        return text + ("" if self.lost == 0 else f"; {self.lost} frames NOT in this log")
+
+
+def sidecar_path(log: Path | str) -> Path:
+    """The summary JSON written beside ``log`` (``frames.blf`` -> ``frames.blf.json``)."""
+    log = Path(log)
+    return log.with_name(log.name + ".json")
+
+
+class FlushingBLFWriter(can.BLFWriter):
+    """BLFWriter that can push its pending container and a current header to the OS.
+
+    python-can's BLFWriter keeps up to 128 KiB of frames in memory and writes the file header
+    (object count, start time) only in ``stop()``; a killed recorder would lose both. ``flush``
+    uses the writer's own ``_flush`` and ``_write_header`` (python-can 4.x; pinned < 5).
+    """
+
+    def flush(self) -> None:
+        while self._buffer_size:
+            self._flush()
+        end = self.file.tell()
+        self.file.seek(0)
+        self._write_header(end)
+        self.file.seek(end)
+        self.file.flush()
+
+
+class AscFlushWriter(can.ASCWriter):
+    """ASCWriter with a flush, and a start time whose milliseconds are written as three digits.
+
+    python-can 4.6 writes the "Begin Triggerblock" time as ``...:%S.{msec}`` without padding, so
+    a start at 12:00:00.045 reads back (its own ASCReader, ``%f``) as 12:00:00.45: every absolute
+    timestamp in the log is then off by up to 0.9 s. CANoe's format has three digits.
+    """
+
+    def _format_header_datetime(self, dt: datetime) -> str:
+        return dt.strftime(f"%a %b %d %H:%M:%S.{dt.microsecond // 1000:03d} %Y")
+
+    def flush(self) -> None:
+        self.file.flush()
+
+
+def open_writer(path: Path) -> FlushingBLFWriter | AscFlushWriter:
+    suffix = path.suffix.lower()
+    if suffix == ".blf":
+        return FlushingBLFWriter(path)
+    if suffix == ".asc":
+        # line-buffered: every frame reaches the OS as a whole line, a killed recorder leaves no
+        # half-written line behind
+        return AscFlushWriter(open(path, "w", buffering=1, encoding="ascii"))
+    raise ConfigError(
+        f"recorder log {str(path)!r}: format {suffix or '(none)'!r} not supported; use one of "
+        f"{', '.join(LOG_SUFFIXES)}"
+    )
+
+
+def frames_summary(path: Path, period: float, bitrate: float = 1e6) -> dict[str, Any]:
+    """Count the frames of a log and model its bus load per SYNC cycle (reads to the end)."""
+    out: dict[str, Any] = {
+        "path": path.name,
+        "frames": 0,
+        "sync": 0,
+        "readable": False,
+        "error": None,
+    }
+    messages = []
+    try:
+        with can.LogReader(str(path)) as reader:
+            for msg in reader:
+                messages.append(msg)
+        out["readable"] = True
+    except Exception as err:  # a log cut short: count what was read, say why it stopped
+        out["error"] = f"{type(err).__name__}: {err}"
+    out["frames"] = len(messages)
+    out["sync"] = sum(
+        1 for m in messages if m.arbitration_id == cob_ids.SYNC and not m.is_extended_id
+    )
+    cycles = frames_by_cycle(messages)
+    loads = cycle_loads(cycles, bitrate=bitrate, period=period)
+    if loads:
+        pct = np.array([c.load_pct for c in loads])
+        out["bus_load_pct"] = {"mean": float(pct.mean()), "max": float(pct.max())}
+        out["cycles_not_fitting"] = int(sum(not c.fits for c in loads))
+        out["bus_load_per_cycle"] = pct.round(3).tolist()
+    tpdo: dict[str, int] = {}
+    for m in messages:
+        nid = None if m.is_extended_id else cob_ids.node_of_tpdo(m.arbitration_id)
+        if nid is not None:
+            key = f"node {nid}"
+            tpdo[key] = tpdo.get(key, 0) + 1
+    out["tpdo_per_node"] = tpdo
+    return out

@@ -1,0 +1,64 @@
+"""Bus load per SYNC cycle from the frames actually exchanged, by the bus timing model.
+
+Used off the hot path: the emulator keeps each cycle's frames (identifier, data, 29-bit flag) and
+measures them at the end of a run; the report does the same from the frames log, where every
+node's frames are. Frame lengths are cached by content: a bench's frames repeat.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from functools import lru_cache
+
+import can
+
+from hil.transport.bus_timing import Frame, frame_bits
+
+__all__ = ["CycleLoad", "cycle_loads", "frames_by_cycle", "wire_bits"]
+
+SYNC_COB_ID = 0x080
+
+
+@dataclass(frozen=True)
+class CycleLoad:
+    """One SYNC cycle: frame count, bits on the wire, load of the period (%), whether it fits."""
+
+    frames: int
+    bits: int
+    load_pct: float
+    fits: bool
+
+
+@lru_cache(maxsize=65536)
+def wire_bits(arbitration_id: int, data: bytes, extended: bool) -> int:
+    """Exact bits of a classic CAN data frame on the wire (stuffing from its bits, IFS included)."""
+    return frame_bits(Frame(arbitration_id, data, is_extended_id=extended))
+
+
+def cycle_loads(
+    cycles: Iterable[Sequence[tuple[int, bytes, bool]]], *, bitrate: float, period: float
+) -> list[CycleLoad]:
+    """Load of each cycle, given its frames as ``(id, data, extended)``."""
+    out = []
+    for frames in cycles:
+        bits = sum(wire_bits(i, d, e) for i, d, e in frames)
+        t = bits / bitrate
+        out.append(CycleLoad(len(frames), bits, 100.0 * t / period, t <= period))
+    return out
+
+
+def frames_by_cycle(messages: Iterable[can.Message]) -> list[list[tuple[int, bytes, bool]]]:
+    """Split a frame stream into SYNC cycles (each starting with its SYNC and ending before the
+    next); frames before the first SYNC (start-up) and after the last SYNC cycle (shutdown, no
+    period to fit in) are dropped."""
+    cycles: list[list[tuple[int, bytes, bool]]] = []
+    for m in messages:
+        if m.is_error_frame or m.is_remote_frame:
+            continue
+        key = (m.arbitration_id, bytes(m.data), m.is_extended_id)
+        if m.arbitration_id == SYNC_COB_ID and not m.is_extended_id:
+            cycles.append([key])
+        elif cycles:
+            cycles[-1].append(key)
+    return cycles[:-1]

@@ -1,0 +1,493 @@
+"""The ``loopback`` python-can interface: a CAN bus between processes of one host, for kernels
+without SocketCAN.
+
+It is python-can's UDP multicast transport (one datagram per frame, kernel receive timestamps)
+with the socket pinned to the loopback interface, and a fixed binary layout of the frame in place
+of python-can's msgpack body:
+
+- the group is joined on 127.0.0.1 (``IP_ADD_MEMBERSHIP`` with interface address 127.0.0.1),
+- sent datagrams leave through 127.0.0.1 (``IP_MULTICAST_IF``) with TTL 0 (``IP_MULTICAST_TTL``:
+  no router would forward them, and the kernel never puts them on a real interface),
+- ``IP_MULTICAST_LOOP`` 1 so that the other sockets of the host receive them,
+- the socket is bound to the group address itself, never to ``INADDR_ANY``.
+
+The stock ``udp_multicast`` interface binds to ``INADDR_ANY`` and joins on the default interface,
+so its frames (and IGMP reports) do go out on the LAN. Pinned this way, nothing leaves the host;
+``tests/hil/transport/test_no_leak_netns.py`` checks it with a veth pair in a network
+namespace. Linux delivers loopback multicast even when ``lo`` lacks the MULTICAST flag
+(checked in a fresh network namespace, whose ``lo`` has it off), so no set-up step is needed.
+
+Each channel name maps deterministically (BLAKE2s of the name) to a group in 239.255.0.0/16
+(IPv4 local scope, RFC 2365) and a port in 30000..32767 (below Linux's ephemeral range). Every
+datagram is a 20-byte header, then the frame::
+
+    magic "HIL\\x02" (4) | channel tag (4) | sender id (8) | sequence number (4, big-endian)
+    CAN-ID (4, big-endian) | flags (1) | DLC (1) | data (0..64)
+
+so that a hash collision between two channels never mixes their frames (the tag differs), a bus
+object drops its own frames unless ``receive_own_messages`` (the sender id, random per object),
+and frames a receiver missed show up as gaps in a sender's sequence numbers.
+
+flags: bit 0 29-bit identifier, 1 remote frame, 2 error frame, 3 CAN FD, 4 bit-rate switch,
+5 error state indicator. python-can's ``pack_message`` / ``unpack_message`` (msgpack of the
+Message's fields) cost 1.3 µs and 2.6 µs per frame against 0.3 µs and 1.3 µs for this layout
+(timeit, python-can 4.6); a lockstep cycle of the gymnast moves 8 frames through three processes,
+and unpacking was the largest item (28 %) of the recorder's time (py-spy). The Message is still
+python-can's, built with ``check=True``.
+
+SocketCAN semantics kept: a bus object does not receive its own frames unless
+``receive_own_messages=True`` (then with ``is_rx=False``); other bus objects, in this process or
+another, do; frames of one sender arrive in order; classical CAN, CAN FD and error frames pass.
+The receive buffer (``SO_RCVBUF``, forced past ``net.core.rmem_max`` where the process may)
+holds more than a second of a saturated 1 Mbit/s bus; the kernel's drop counter of the socket
+(``SO_MEMINFO``, also reported in-band by ``SO_RXQ_OVFL``) is exposed as
+:attr:`LoopbackBus.kernel_drops`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import hashlib
+import itertools
+import os
+import re
+import select
+import socket
+import struct
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import can
+
+__all__ = [
+    "DEFAULT_CHANNEL",
+    "DEFAULT_RECEIVE_BUFFER",
+    "LOOPBACK_ADDRESS",
+    "ChannelAddress",
+    "LoopbackBus",
+    "LoopbackStats",
+    "channel_address",
+    "open_loopback_socket",
+    "read_socket_drops",
+    "set_receive_buffer",
+]
+
+#: The channel ``hil`` tools meet on when no ``--bus`` is given.
+DEFAULT_CHANNEL = "hil"
+#: The only interface the transport uses.
+LOOPBACK_ADDRESS = "127.0.0.1"
+#: Requested receive buffer, bytes (the kernel doubles it; one datagram costs about 1.3 KB of
+#: buffer, so this holds some 13,000 frames: well over a second of a saturated 1 Mbit/s bus).
+DEFAULT_RECEIVE_BUFFER = 8 * 1024 * 1024
+
+_CHANNEL_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,62}")
+_GROUP_PREFIX = (239, 255)
+_PORT_BASE = 30000
+_PORT_COUNT = 2768
+_MAGIC = b"HIL\x02"
+_HEADER = struct.Struct("!4s4s8sI")
+_FRAME = struct.Struct("!IBB")  # CAN-ID, flags, DLC; the data follow
+_EXTENDED, _REMOTE, _ERROR, _FD, _BRS, _ESI = 1, 2, 4, 8, 16, 32
+_MAX_DATAGRAM = 2048
+
+# Linux socket options the socket module does not name.
+_SO_TIMESTAMPNS = 35
+_SO_RXQ_OVFL = 40
+_SO_RCVBUFFORCE = 33
+_SO_MEMINFO = 55
+_SK_MEMINFO_DROPS = 8
+_IP_MULTICAST_ALL = 49
+_TIMESPEC = struct.Struct("@ll")
+_ANCILLARY_SIZE = socket.CMSG_SPACE(_TIMESPEC.size) + socket.CMSG_SPACE(4)
+
+
+@dataclass(frozen=True)
+class ChannelAddress:
+    """Where a loopback channel lives: its multicast group, port and the tag in its datagrams."""
+
+    channel: str
+    group: str
+    port: int
+    tag: bytes
+
+
+def channel_address(channel: str) -> ChannelAddress:
+    """Map a channel name to its group, port and tag (deterministic, same in every process).
+
+    Parameters
+    ----------
+    channel : str
+        1..63 characters of ``[A-Za-z0-9_.-]``, starting with a letter or digit.
+
+    Raises
+    ------
+    ValueError
+        The name breaks that rule (python-can's convention for bad constructor arguments).
+    """
+    if not isinstance(channel, str) or _CHANNEL_RE.fullmatch(channel) is None:
+        raise ValueError(
+            f"loopback channel {channel!r} must be 1..63 characters of [A-Za-z0-9_.-] "
+            "starting with a letter or digit"
+        )
+    digest = hashlib.blake2s(channel.encode("ascii"), digest_size=8).digest()
+    group = f"{_GROUP_PREFIX[0]}.{_GROUP_PREFIX[1]}.{digest[0]}.{digest[1]}"
+    port = _PORT_BASE + int.from_bytes(digest[2:4], "big") % _PORT_COUNT
+    return ChannelAddress(channel, group, port, digest[4:8])
+
+
+def set_receive_buffer(sock: socket.socket, size: int) -> int:
+    """Ask for a receive buffer of ``size`` bytes; returns what the kernel granted.
+
+    ``SO_RCVBUFFORCE`` (allowed with CAP_NET_ADMIN) passes ``net.core.rmem_max``; without the
+    capability ``SO_RCVBUF`` is capped there. Linux reports twice the requested size (its
+    bookkeeping overhead).
+    """
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, _SO_RCVBUFFORCE, size)
+    except OSError:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)
+    return int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+
+
+def read_socket_drops(sock: socket.socket) -> int | None:
+    """The kernel's count of datagrams/frames dropped on ``sock`` (``SO_MEMINFO``), or None.
+
+    Works for UDP and SocketCAN raw sockets alike (the counter ``SO_RXQ_OVFL`` reports in-band);
+    None where the kernel does not offer ``SO_MEMINFO`` with its drop count.
+    """
+    try:
+        raw = sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, 4 * (_SK_MEMINFO_DROPS + 1))
+    except OSError:
+        return None
+    if len(raw) < 4 * (_SK_MEMINFO_DROPS + 1):
+        return None
+    return int(struct.unpack_from("I", raw, 4 * _SK_MEMINFO_DROPS)[0])
+
+
+def open_loopback_socket(address: ChannelAddress, receive_buffer: int) -> socket.socket:
+    """A UDP socket on ``address``'s group, pinned to 127.0.0.1, checked after set-up.
+
+    Raises
+    ------
+    can.CanInitializationError
+        A socket option could not be set or did not take (the message names it); the socket is
+        closed.
+    """
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    step = "socket()"
+    try:
+        loopback = socket.inet_aton(LOOPBACK_ADDRESS)
+        group = socket.inet_aton(address.group)
+        step = "SO_REUSEADDR"
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        step = "IP_MULTICAST_IF 127.0.0.1"
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, loopback)
+        step = "IP_MULTICAST_TTL 0"
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+        step = "IP_MULTICAST_LOOP 1"
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+        with contextlib.suppress(OSError):  # Linux only: hear only the groups this socket joined
+            sock.setsockopt(socket.IPPROTO_IP, _IP_MULTICAST_ALL, 0)
+        step = "SO_TIMESTAMPNS"
+        sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.SOL_SOCKET, _SO_RXQ_OVFL, 1)
+        step = f"receive buffer of {receive_buffer} bytes"
+        set_receive_buffer(sock, receive_buffer)
+        step = f"bind to {address.group}:{address.port}"
+        sock.bind((address.group, address.port))
+        step = f"IP_ADD_MEMBERSHIP {address.group} on 127.0.0.1"
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, group + loopback)
+        sock.setblocking(False)
+        step = "check of the pinned options"
+        if sock.getsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL) != 0:
+            raise OSError(errno.EINVAL, "IP_MULTICAST_TTL did not stay 0")
+        if sock.getsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, 4) != loopback:
+            raise OSError(errno.EINVAL, "IP_MULTICAST_IF is not 127.0.0.1")
+        if sock.getsockname() != (address.group, address.port):
+            raise OSError(errno.EINVAL, f"socket bound to {sock.getsockname()}")
+    except OSError as err:
+        sock.close()
+        raise can.CanInitializationError(
+            f"loopback channel {address.channel!r} ({address.group}:{address.port}): {step} "
+            f"failed: {err}"
+        ) from err
+    return sock
+
+
+@dataclass(frozen=True)
+class LoopbackStats:
+    """Counters of one :class:`LoopbackBus` (a snapshot).
+
+    Attributes
+    ----------
+    sent : int
+        Frames this bus object sent.
+    received : int
+        Frames handed to the caller (own echoes included where asked for).
+    own_dropped : int
+        Own frames discarded because ``receive_own_messages`` is off.
+    sequence_gaps : int
+        Frames of other senders that never arrived (gaps in their sequence numbers).
+    reordered : int
+        Frames that arrived after a later frame of the same sender.
+    foreign : int
+        Datagrams on the group/port that were not frames of this channel (hash collision of two
+        channel names, or another program), discarded.
+    kernel_drops : int or None
+        Datagrams the kernel dropped because the receive buffer was full (``SO_MEMINFO``).
+    """
+
+    sent: int
+    received: int
+    own_dropped: int
+    sequence_gaps: int
+    reordered: int
+    foreign: int
+    kernel_drops: int | None
+
+
+class LoopbackBus(can.BusABC):
+    """A CAN bus shared by every process of this host that opens the same channel name.
+
+    Parameters
+    ----------
+    channel : str
+        Channel name (see :func:`channel_address`); default ``DEFAULT_CHANNEL``.
+    receive_own_messages : bool
+        Also receive the frames this object sends (with ``is_rx=False``), as SocketCAN's
+        ``CAN_RAW_RECV_OWN_MSGS``.
+    fd : bool
+        Accept CAN FD frames (default True); when False, sending one raises and received ones are
+        ignored, as on a classical-only SocketCAN socket.
+    receive_buffer : int
+        Requested ``SO_RCVBUF`` in bytes (default ``DEFAULT_RECEIVE_BUFFER``).
+    can_filters : optional
+        See :meth:`can.BusABC.set_filters` (applied in user space).
+    **kwargs
+        Passed to :class:`can.BusABC`; bus options of other interfaces (``bitrate``,
+        ``data_bitrate``, ``single_handle`` ...) are accepted and ignored.
+
+    Raises
+    ------
+    ValueError
+        Bad channel name or receive buffer size.
+    can.CanInitializationError
+        The socket could not be set up (the message names the failing step).
+    """
+
+    def __init__(
+        self,
+        channel: Any = None,
+        receive_own_messages: bool = False,
+        fd: bool = True,
+        receive_buffer: int = DEFAULT_RECEIVE_BUFFER,
+        can_filters: can.typechecking.CanFilters | None = None,
+        **kwargs: Any,
+    ) -> None:
+        name = DEFAULT_CHANNEL if channel is None else str(channel)
+        self.address = channel_address(name)
+        if not isinstance(receive_buffer, int) or not 256 <= receive_buffer <= 1 << 30:
+            raise ValueError(f"receive_buffer (={receive_buffer!r}) must be in [256, 2**30] bytes")
+        self._socket = open_loopback_socket(self.address, receive_buffer)
+        self._destination = (self.address.group, self.address.port)
+        self._tag = self.address.tag
+        self._sender_id = os.urandom(8)
+        self._sequence = itertools.count()
+        self._receive_own = bool(receive_own_messages)
+        self._fd = bool(fd)
+        self._can_protocol = can.CanProtocol.CAN_FD if self._fd else can.CanProtocol.CAN_20
+        self._last_seq: dict[bytes, int] = {}
+        self._sent = 0
+        self._received = 0
+        self._own_dropped = 0
+        self._gaps = 0
+        self._reordered = 0
+        self._foreign = 0
+        self._inband_drops = 0
+        self.receive_buffer_size = int(self._socket.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+        self.channel_info = (
+            f"loopback channel {name!r} ({self.address.group}:{self.address.port} on lo)"
+        )
+        self.channel = name
+        try:
+            super().__init__(channel=name, can_filters=can_filters, **kwargs)
+        except BaseException:
+            self._socket.close()
+            raise
+
+    # -- sending ------------------------------------------------------------------------------
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Send ``msg`` to every other bus object on the channel.
+
+        Raises
+        ------
+        can.CanOperationError
+            The frame is invalid (python-can's checks), FD on a classical bus, or the socket
+            failed.
+        can.CanTimeoutError
+            The socket's send buffer stayed full for ``timeout`` s.
+        """
+        if msg.is_fd and not self._fd:
+            raise can.CanOperationError(
+                f"{self.channel_info}: CAN FD frame on a bus opened fd=False"
+            )
+        try:
+            # python-can's own validation of a Message (what Message(check=True) runs)
+            msg._check()
+        except ValueError as err:
+            raise can.CanOperationError(f"{self.channel_info}: invalid frame: {err}") from err
+        seq = next(self._sequence) & 0xFFFFFFFF
+        flags = (
+            (_EXTENDED if msg.is_extended_id else 0)
+            | (_REMOTE if msg.is_remote_frame else 0)
+            | (_ERROR if msg.is_error_frame else 0)
+            | (_FD if msg.is_fd else 0)
+            | (_BRS if msg.bitrate_switch else 0)
+            | (_ESI if msg.error_state_indicator else 0)
+        )
+        try:
+            packet = b"".join(
+                (
+                    _HEADER.pack(_MAGIC, self._tag, self._sender_id, seq),
+                    _FRAME.pack(msg.arbitration_id, flags, msg.dlc),
+                    msg.data or b"",
+                )
+            )
+        except (struct.error, TypeError) as err:  # what Message._check lets through
+            raise can.CanOperationError(f"{self.channel_info}: invalid frame: {err}") from err
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            try:
+                self._socket.sendto(packet, self._destination)
+                break
+            except BlockingIOError:
+                remaining = None if deadline is None else deadline - time.monotonic()
+                if remaining is not None and remaining <= 0:
+                    raise can.CanTimeoutError(f"{self.channel_info}: send timed out") from None
+                select.select([], [self._socket], [], remaining)
+            except OSError as err:
+                raise can.CanOperationError(f"{self.channel_info}: send failed: {err}") from err
+        self._sent += 1
+
+    # -- receiving ----------------------------------------------------------------------------
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        sock = self._socket
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            try:
+                data, ancillary, _flags, _addr = sock.recvmsg(_MAX_DATAGRAM, _ANCILLARY_SIZE)
+            except BlockingIOError:
+                remaining = None if deadline is None else deadline - time.monotonic()
+                if remaining is not None and remaining <= 0:
+                    return None, False
+                try:
+                    readable, _, _ = select.select([sock], [], [], remaining)
+                except (OSError, ValueError) as err:
+                    raise can.CanOperationError(f"{self.channel_info}: wait failed: {err}") from err
+                if not readable:
+                    return None, False
+                continue
+            except OSError as err:
+                raise can.CanOperationError(f"{self.channel_info}: receive failed: {err}") from err
+            msg = self._decode(data, ancillary)
+            if msg is not None:
+                self._received += 1
+                return msg, False
+
+    def _decode(self, data: bytes, ancillary: list[tuple[int, int, bytes]]) -> can.Message | None:
+        if len(data) < _HEADER.size + _FRAME.size:
+            self._foreign += 1
+            return None
+        magic, tag, sender, seq = _HEADER.unpack_from(data)
+        if magic != _MAGIC or tag != self._tag:
+            self._foreign += 1
+            return None
+        own = sender == self._sender_id
+        if own:
+            if not self._receive_own:
+                self._own_dropped += 1
+                return None
+        else:
+            last = self._last_seq.get(sender)
+            if last is not None:
+                step = (seq - last) & 0xFFFFFFFF
+                if step == 0 or step >= 0x80000000:
+                    self._reordered += 1
+                    seq = last
+                else:
+                    self._gaps += step - 1
+            self._last_seq[sender] = seq
+        timestamp = None
+        for level, kind, payload in ancillary:
+            if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS:
+                seconds, nanoseconds = _TIMESPEC.unpack_from(payload)
+                timestamp = seconds + nanoseconds * 1e-9
+            elif level == socket.SOL_SOCKET and kind == _SO_RXQ_OVFL:
+                self._inband_drops = struct.unpack_from("I", payload)[0]
+        if timestamp is None:
+            timestamp = time.time()
+        can_id, flags, dlc = _FRAME.unpack_from(data, _HEADER.size)
+        try:
+            msg = can.Message(
+                timestamp=timestamp,
+                arbitration_id=can_id,
+                is_extended_id=bool(flags & _EXTENDED),
+                is_remote_frame=bool(flags & _REMOTE),
+                is_error_frame=bool(flags & _ERROR),
+                is_fd=bool(flags & _FD),
+                bitrate_switch=bool(flags & _BRS),
+                error_state_indicator=bool(flags & _ESI),
+                dlc=dlc,
+                data=data[_HEADER.size + _FRAME.size :],
+                is_rx=not own,
+                check=True,
+            )
+        except (ValueError, TypeError):  # a malformed frame: not one of this channel's
+            self._foreign += 1
+            return None
+        if msg.is_fd and not self._fd:
+            return None
+        return msg
+
+    # -- bookkeeping --------------------------------------------------------------------------
+
+    @property
+    def kernel_drops(self) -> int | None:
+        """Datagrams the kernel dropped on this bus's socket because its buffer was full."""
+        if self._socket.fileno() < 0:
+            return self._inband_drops
+        drops = read_socket_drops(self._socket)
+        return self._inband_drops if drops is None else max(drops, self._inband_drops)
+
+    @property
+    def stats(self) -> LoopbackStats:
+        """A snapshot of this bus object's counters."""
+        return LoopbackStats(
+            sent=self._sent,
+            received=self._received,
+            own_dropped=self._own_dropped,
+            sequence_gaps=self._gaps,
+            reordered=self._reordered,
+            foreign=self._foreign,
+            kernel_drops=self.kernel_drops,
+        )
+
+    def fileno(self) -> int:
+        """The socket's file descriptor (readable when a datagram is queued)."""
+        return self._socket.fileno()
+
+    def shutdown(self) -> None:
+        """Leave the group and close the socket (idempotent)."""
+        if self._is_shutdown:
+            return
+        super().shutdown()
+        self._socket.close()
+
+    @staticmethod
+    def _detect_available_configs() -> list[can.typechecking.AutoDetectedConfig]:
+        return [{"interface": "loopback", "channel": DEFAULT_CHANNEL}]

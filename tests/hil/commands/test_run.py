@@ -1,0 +1,236 @@
+"""``hil run`` end to end: three OS processes on the loopback bus, the report, the verdicts."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import can
+import pytest
+
+REPO = Path(__file__).resolve().parents[3]
+SCENARIOS = REPO / "scenarios"
+
+
+def _run(*args: str, timeout: float = 120) -> tuple[int, dict[str, Any]]:
+    out = subprocess.run(
+        [sys.executable, "-m", "hil", "run", *args, "--json", "--quiet"],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=REPO,
+    )
+    assert out.stdout.strip(), out.stderr
+    return out.returncode, json.loads(out.stdout)
+
+
+def _cycles_of(log: Path) -> list[list[int]]:
+    """COB-IDs of every SYNC cycle of a frames log (frames after each SYNC, up to the next)."""
+    cycles: list[list[int]] = []
+    with can.LogReader(str(log)) as reader:
+        for m in reader:
+            if m.arbitration_id == 0x080:
+                cycles.append([])
+            elif cycles:
+                cycles[-1].append(m.arbitration_id)
+    return cycles
+
+
+@pytest.fixture(scope="module")
+def motor_lockstep(tmp_path_factory: pytest.TempPathFactory) -> tuple[int, dict[str, Any], Path]:
+    out = tmp_path_factory.mktemp("motor") / "run"
+    code, report = _run(str(SCENARIOS / "motor_step.toml"), "--mode", "lockstep", "--out", str(out))
+    return code, report, out
+
+
+def test_lockstep_motor_step_meets_the_targets_over_the_bus(motor_lockstep: Any) -> None:
+    code, report, _ = motor_lockstep
+    assert code == 0, report.get("error")
+    assert report["outcome"] == "ok"
+    assert report["mode"] == "lockstep"
+    assert report["bus"].startswith("loopback:hil-")
+    (rec,) = report["metrics"]
+    assert rec["overshoot_pct"] <= 20.0
+    assert rec["rise_time_s"] <= 0.025
+    assert rec["steady_state_error_pct"] <= 2.0
+    assert all(v["pass"] for v in report["verdicts"])
+    assert {v["target"] for v in report["verdicts"]} >= {"overshoot_pct_max", "deadline_misses_max"}
+    # the bus run beside the offline run: within the effect of the one-cycle PDO delay
+    (off,) = report["offline"]["metrics"]
+    assert abs(rec["overshoot_pct"] - off["overshoot_pct"]) < 3.0
+    assert abs(rec["rise_time_s"] - off["rise_time_s"]) < 0.003
+    assert set(report["timing"]) == {
+        "sync_lateness_us",
+        "tpdo_latency_us",
+        "compute_us",
+        "rpdo_latency_us",
+    }
+    assert report["deadline_misses"] == 0
+    assert report["missing_frames"] == 0
+    assert 0 < report["bus_load_pct"]["mean"] < 80
+
+
+def test_lockstep_frames_every_cycle(motor_lockstep: Any) -> None:
+    """One SYNC per control cycle, and every node's TPDO in every cycle, in the frames log."""
+    _, report, out = motor_lockstep
+    cycles = _cycles_of(out / "frames.blf")
+    n = report["cycles"]
+    assert n == 500
+    assert len(cycles) >= n  # the safe stop after the run adds a few cycles of its own
+    for k, ids in enumerate(cycles[:n]):
+        assert 0x181 in ids, f"cycle {k}: no TPDO from node 1"
+        assert 0x201 in ids, f"cycle {k}: no RPDO to node 1"
+    assert report["frames_logged"] == sum(len(c) + 1 for c in cycles) + _before_first_sync(out)
+    assert (out / "report.md").read_text().count("| shaft |") >= 5
+
+
+def _before_first_sync(out: Path) -> int:
+    n = 0
+    with can.LogReader(str(out / "frames.blf")) as reader:
+        for m in reader:
+            if m.arbitration_id == 0x080:
+                break
+            n += 1
+    return n
+
+
+def test_gymnast_lockstep_all_nodes_every_cycle(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    code, report = _run(
+        str(SCENARIOS / "gymnast_case1.toml"),
+        "--variant",
+        "servo_coupled",
+        "--duration",
+        "0.3",
+        "--out",
+        str(out),
+        "--no-offline",
+    )
+    assert report["outcome"] == "ok", report.get("error")
+    assert report["variant"] == "servo_coupled"
+    cycles = _cycles_of(out / "frames.blf")
+    for k, ids in enumerate(cycles[: report["cycles"]]):
+        assert {0x181, 0x182, 0x183, 0x184} <= set(ids), f"cycle {k}: {sorted(map(hex, ids))}"
+    assert report["bus_load_pct"]["max"] < 100.0
+    assert code in (0, 3)  # 0.3 s is too short to settle: the balance target may fail
+
+
+def test_short_realtime_run_gives_a_complete_report(tmp_path: Path) -> None:
+    code, report = _run(
+        str(SCENARIOS / "motor_step.toml"),
+        "--mode",
+        "realtime",
+        "--duration",
+        "0.3",
+        "--out",
+        str(tmp_path / "rt"),
+        "--no-offline",
+    )
+    assert report["outcome"] == "ok", report.get("error")
+    assert report["cycles"] == 300
+    for name in ("sync_lateness_us", "tpdo_latency_us", "compute_us", "rpdo_latency_us"):
+        p = report["timing"][name]
+        assert p["p50"] is not None
+        assert 0 <= p["p50"] <= p["p99"] <= p["max"]
+    assert report["baseline"]["sync_lateness_us"]["p50"] is not None
+    assert isinstance(report["deadline_misses"], int)
+    assert isinstance(report["missing_frames"], int)
+    assert report["realtime_settings"]["gc_disabled"] is True
+    assert report["frames_logged"] > 300
+    assert code in (0, 3)  # a noisy host may miss deadlines: then the spec says so
+
+
+def test_failing_specification_exits_non_zero(tmp_path: Path) -> None:
+    strict = tmp_path / "strict.toml"
+    text = (
+        (SCENARIOS / "motor_step.toml")
+        .read_text()
+        .replace("overshoot_pct_max = 20.0", "overshoot_pct_max = 1.0")
+    )
+    strict.write_text(text)
+    code, report = _run(str(strict), "--out", str(tmp_path / "run"), "--no-offline")
+    assert report["outcome"] == "ok"
+    assert code == 3
+    failed = [v for v in report["verdicts"] if not v["pass"]]
+    assert [v["target"] for v in failed] == ["overshoot_pct_max"]
+
+
+def test_user_controller_from_a_file(tmp_path: Path) -> None:
+    code, report = _run(str(REPO / "examples" / "joint_pd.toml"), "--out", str(tmp_path / "run"))
+    assert code == 0, report.get("error")
+    (rec,) = report["metrics"]
+    assert rec["controller"] == "joint_pd"
+    assert rec["reference"] == 0.5
+    assert rec["steady_state_error_pct"] < 2.0
+
+
+def _pid_of(role: str, out: Path) -> int | None:
+    for cmd in Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            argv = cmd.read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if role.encode() in argv and str(out).encode() in b" ".join(argv):
+            return int(cmd.parent.name)
+    return None
+
+
+def test_killed_emulator_ends_the_run_with_a_report(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "hil",
+            "run",
+            str(SCENARIOS / "gymnast_case1.toml"),
+            "--duration",
+            "30",
+            "--out",
+            str(out),
+            "--no-offline",
+            "--json",
+            "--quiet",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        cwd=REPO,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while not (out / ".progress").exists() or (out / ".progress").read_text().split()[:1] == [
+            "0"
+        ]:
+            assert time.monotonic() < deadline, "the run never started cycling"
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.05)
+        pid = _pid_of("emulate", out)
+        assert pid is not None
+        os.kill(pid, signal.SIGKILL)
+        t_kill, wall_kill = time.monotonic(), time.time()
+        stdout, _ = proc.communicate(timeout=30)
+        took = time.monotonic() - t_kill
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 1
+    report = json.loads(stdout)
+    assert report["outcome"] == "failed"
+    assert "emulator" in report["error"]
+    # every process is stopped within 3 s (the supervisor writes run.json once they are); the
+    # report and its plots follow
+    stopped = (out / "run.json").stat().st_mtime - wall_kill
+    assert stopped < 3.0, f"the processes took {stopped:.1f} s to stop after the emulator died"
+    assert took < 8.0, f"the run took {took:.1f} s to end after the emulator died"
+    # the frames log reads to the end, and the report counts it
+    with can.LogReader(str(out / "frames.blf")) as reader:
+        n = sum(1 for _ in reader)
+    assert n == report["frames_logged"] > 0
+    assert (out / "report.md").exists()

@@ -1,0 +1,177 @@
+"""The report's plots: written, not trivial, and the targets drawn where they apply."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from matplotlib.image import imread
+
+from controllers.build import build_controller
+from hil.core.config import load_scenario
+from hil.processes.offline import run_variant
+from hil.results.figures import figures
+from hil.results.plots import (
+    RunData,
+    markdown,
+    mechanism_plot,
+    run_plots,
+    step_response_plot,
+    variants_plot,
+)
+from hil.results.references import step_levels, tip_reference
+from plant_emulator.build import build_plant
+
+SCENARIOS = Path(__file__).resolve().parents[3] / "scenarios"
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def _short(name: str, duration: float) -> Any:
+    sc = load_scenario(SCENARIOS / name)
+    return sc, [
+        dataclasses.replace(v, control=dataclasses.replace(v.control, duration_s=duration))
+        for v in sc.variants
+    ]
+
+
+def _is_png(path: Path, min_bytes: int = 15_000) -> bool:
+    data = path.read_bytes()
+    return data.startswith(PNG) and len(data) > min_bytes
+
+
+@pytest.fixture(scope="module")
+def motor() -> tuple[Any, Any, Any, Any]:
+    sc, variants = _short("motor_step.toml", 0.2)
+    v = variants[0]
+    tr, law = run_variant(v)
+    return sc, v, tr, law
+
+
+def test_offline_run_gets_every_plot(tmp_path: Path, motor: Any) -> None:
+    sc, v, tr, law = motor
+    metrics, _ = figures(v, tr, law)
+    plots = run_plots(
+        tmp_path / "plots", v, sc.spec, RunData("offline", tr, metrics=metrics), title="t", law=law
+    )
+    names = [p.name for p in plots]
+    assert names == [
+        "step_response",
+        "angles",
+        "velocities",
+        "torques",
+        "currents",
+        "velocity_estimate",
+        "timing",
+    ]  # no bus load offline; a bare shaft has no mechanism to draw
+    for p in plots:
+        assert _is_png(p.path), p.path
+    lines = markdown(plots, tmp_path)
+    assert "![Step response against the specification's targets](plots/step_response.png)" in lines
+
+
+def test_bus_data_add_the_bus_plots_and_the_offline_run(tmp_path: Path, motor: Any) -> None:
+    sc, v, tr, law = motor
+    rng = np.random.default_rng(0)
+    m = len(tr.t)
+    timing = {
+        k: rng.gamma(4.0, 50.0, m)
+        for k in ("sync_lateness_us", "tpdo_latency_us", "compute_us", "rpdo_latency_us")
+    }
+    bus = RunData(
+        "over the bus (realtime)",
+        tr,
+        tau_true=tr.tau_meas,
+        timing=timing,
+        baseline_us=rng.gamma(3.0, 20.0, m),
+        bus_load_pct=25 + rng.random(m),
+        realtime=True,
+    )
+    plots = run_plots(tmp_path, v, sc.spec, bus, title="t", law=law, offline=RunData("off", tr))
+    names = {p.name for p in plots}
+    assert {"timing", "bus_load", "step_response"} <= names
+    for p in plots:
+        assert _is_png(p.path), p.path
+
+
+def test_the_step_targets_are_drawn(tmp_path: Path, motor: Any) -> None:
+    """The same response with and without the spec's targets: the pixels differ where the
+    overshoot limit and the rise-time limit are drawn."""
+    sc, v, tr, law = motor
+    mech = build_plant(v.plant).mechanism
+    levels = step_levels(law, tr.q_meas, float(tr.t[-1]), mech.n)
+    assert [(lv.initial, lv.final) for lv in levels] == [(0.0, 1.0)]
+    runs = [("run", "tab:blue", "-", tr.t, tr.q_meas)]
+    for name, spec in (("with", sc.spec), ("without", {})):
+        step_response_plot(
+            tmp_path / f"{name}.png", "t", mech.joint_names, levels, runs, spec, 0.02
+        )
+    assert sc.spec["overshoot_pct_max"] == 20.0
+    a, b = imread(tmp_path / "with.png"), imread(tmp_path / "without.png")
+    assert a.shape == b.shape
+    red = (a[..., 0] > 0.7) & (a[..., 1] < 0.3) & (a[..., 2] < 0.3)  # tab:red limit lines
+    red_without = (b[..., 0] > 0.7) & (b[..., 1] < 0.3) & (b[..., 2] < 0.3)
+    assert red_without.sum() == 0
+    assert red.sum() > 200
+
+
+def test_variants_side_by_side(tmp_path: Path) -> None:
+    sc, variants = _short("motor_step.toml", 0.1)
+    traces, laws = {}, {}
+    for v in variants:
+        traces[v.name], laws[v.name] = run_variant(v)
+    plot = variants_plot(tmp_path, variants, traces, laws, sc.spec, title="t")
+    assert plot is not None
+    assert _is_png(plot.path)
+    one = variants_plot(tmp_path, variants[:1], traces, laws, sc.spec, title="t")
+    assert one is None  # nothing to set beside
+
+
+def test_mechanism_plot_for_the_excavator(tmp_path: Path) -> None:
+    _, variants = _short("excavator_dig.toml", 0.1)
+    v = variants[0]
+    tr, _ = run_variant(v)
+    law = build_controller(v.controller, build_plant(v.plant))
+    tip = tip_reference(law, tr.t)
+    assert tip is not None
+    mechanism_plot(tmp_path / "m.png", "t", build_plant(v.plant).mechanism, tr.t, tr.q_true, tip)
+    assert _is_png(tmp_path / "m.png")
+
+
+def test_bus_run_report_links_its_plots(motor_bus_run: Any) -> None:
+    report, out = motor_bus_run
+    files = [p["file"] for p in report["plots"]]
+    assert {"plots/step_response.png", "plots/timing.png", "plots/bus_load.png"} <= set(files)
+    md = (out / "report.md").read_text()
+    for f in files:
+        assert f"]({f})" in md
+        assert _is_png(out / f)
+
+
+def test_drawing_solves_once_and_gives_what_the_mechanism_gives() -> None:
+    """The drawing's joints and tip, and :func:`hil.results.drawing.tip`, are bit for bit the
+    mechanism's own ``joints(q)`` and ``tip_pose(q)``."""
+    from hil.results.drawing import drawing, tip
+    from plant_emulator.mechanisms import Excavator, Gymnast
+
+    rng = np.random.default_rng(0)
+    exc = Excavator()
+    home = exc.home
+    for dq in rng.uniform(-0.25, 0.25, (200, 3)):
+        q = home + dq
+        try:
+            pts = exc.joints(q)
+        except Exception:  # not assembled there
+            continue
+        d = drawing(exc, q)
+        np.testing.assert_array_equal(d.joints, pts[[1, 2, 4, 5, 7, 8]])
+        np.testing.assert_array_equal(d.ground, pts[[0, 3, 6]])
+        np.testing.assert_array_equal(d.tip, exc.tip_pose(q)[:2])
+        np.testing.assert_array_equal(tip(exc, q), d.tip)
+    gym = Gymnast()
+    for q in rng.uniform(-1.0, 1.0, (20, gym.n)):
+        d = drawing(gym, q)
+        np.testing.assert_array_equal(d.joints, gym.joints(q)[1:])
+        np.testing.assert_array_equal(tip(gym, q), d.tip)
