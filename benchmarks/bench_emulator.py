@@ -58,7 +58,7 @@ def main() -> None:
         emu = Emulator(variant, dev, "lockstep")
         for node in emu.nodes:
             node.tick(0.0)
-        for node_id in emu.layout.drives:  # enabled, OPERATIONAL: the plant is released
+        for node_id in emu.ids.drives:  # enabled, OPERATIONAL: the plant is released
             for index, value, size in ((0x6060, 10, 1), (0x6040, 6, 2), (0x6040, 15, 2)):
                 emu.serve(parse_frame(sdo_download(node_id, index, 0, value, size)))
         emu.serve(parse_frame("000#0100"))

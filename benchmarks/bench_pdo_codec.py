@@ -12,19 +12,23 @@ pre-fetched ``PdoVariable`` handles (its fastest use).
 from __future__ import annotations
 
 import statistics
+import struct
 import timeit
 from collections.abc import Callable
 
 import can
 import canopen
 
-from drives.client import DriveClient, DriveConfig, Setpoint
+from drives import cob_ids
+from drives.client import DriveClient, DriveStartup, Setpoint
 from drives.codec import PdoCodec, PdoEntry
 from drives.device import Cia402Drive
+from drives.nmt import NmtCommand, nmt_message, sync_message
 from drives.objects import eds_path
 
 NUMBER = 2000
 REPEAT = 15
+NODE = 5
 
 
 def median_us(func: Callable[[], object]) -> float:
@@ -48,7 +52,11 @@ def main() -> None:
         [PdoEntry.signal(n) for n in ("statusword", "position_actual", "torque_actual")],
     )
     frame = tx_codec.encode((0x1237, -123_456, 250))
-    bare_rx, bare_tx = rx_codec._pack, tx_codec._unpack_from
+    # the structs the codecs compile for these mappings (drives.codec: little endian, in order)
+    rx_struct, tx_struct = struct.Struct("<Hh"), struct.Struct("<Hih")
+    assert (rx_struct.size, tx_struct.size) == (rx_codec.size, tx_codec.size)
+    assert tx_struct.unpack_from(frame) == tx_codec.decode(frame)
+    bare_rx, bare_tx = rx_struct.pack, tx_struct.unpack_from
 
     def canopen_encode_by_name() -> bytes:
         rpdo["Controlword"].raw = 0x000F
@@ -98,22 +106,25 @@ def main() -> None:
         ),
     ]
 
-    client = DriveClient(canopen.Network(), DriveConfig(5))
+    client = DriveClient(canopen.Network(), DriveStartup(NODE))
     setpoint = Setpoint(controlword=0x000F, target_torque=-250)
-    message = can.Message(arbitration_id=0x185, data=frame, is_extended_id=False)
+    message = can.Message(arbitration_id=cob_ids.tpdo(NODE), data=frame, is_extended_id=False)
     client_encode = median_us(lambda: client.encode_rpdo(setpoint))
     client_decode = median_us(lambda: client.decode_tpdo(message))
 
     now = [0.0]
-    drive = Cia402Drive(5, clock=lambda: now[0], send=lambda msg: None)
+    drive = Cia402Drive(NODE, clock=lambda: now[0], send=lambda msg: None)
     drive.tick(0.0)
+    sdo = cob_ids.sdo_request(NODE)
     for text in ("2F60600A00000000", "2B40600006000000", "2B4060000F000000"):
         drive.handle(
-            can.Message(arbitration_id=0x605, data=bytes.fromhex(text), is_extended_id=False)
+            can.Message(arbitration_id=sdo, data=bytes.fromhex(text), is_extended_id=False)
         )
-    drive.handle(can.Message(arbitration_id=0x000, data=b"\x01\x05", is_extended_id=False))
-    sync = can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)
-    rx = can.Message(arbitration_id=0x205, data=b"\x0f\x00\x06\xff", is_extended_id=False)
+    drive.handle(nmt_message(NmtCommand.START, NODE))
+    sync = sync_message()
+    rx = can.Message(
+        arbitration_id=cob_ids.rpdo(NODE), data=b"\x0f\x00\x06\xff", is_extended_id=False
+    )
 
     def drive_cycle() -> None:
         drive.handle(rx)

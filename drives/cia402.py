@@ -65,7 +65,9 @@ __all__ = [
     "Transition",
     "controlword_toward",
     "decode_command",
+    "is_fault",
     "next_state",
+    "quick_stop_done",
     "quick_stop_stays",
     "settle",
     "state_from_statusword",
@@ -155,6 +157,30 @@ STATE_STATUSWORD: dict[Cia402State, int] = {
     S.FAULT_REACTION_ACTIVE: 0x0F | SW_VOLTAGE_ENABLED,
     S.FAULT: SW_FAULT | SW_VOLTAGE_ENABLED,
 }
+
+
+_FAULT_MASK, _FAULT_VALUE = STATE_MASKS[S.FAULT]
+_QUICK_STOP_MASK, _QUICK_STOP_VALUE = STATE_MASKS[S.QUICK_STOP_ACTIVE]
+
+
+def is_fault(statusword: int) -> bool:
+    """True where the statusword reports FAULT (bits 0..3 and 6 under the mask 0x4F are 0x08).
+
+    FAULT REACTION ACTIVE (0x0F under the same mask) is not FAULT: the drive is still braking.
+    """
+    return statusword & _FAULT_MASK == _FAULT_VALUE
+
+
+def quick_stop_done(statusword: int) -> bool:
+    """True where the statusword reports QUICK STOP ACTIVE with bit 10 (target reached) set.
+
+    A drive whose quick stop option code (0x605A) is 5..8 stays in QUICK STOP ACTIVE after its
+    braking ramp and sets bit 10 once it is at rest: the stop is done. (With the options 1..4 the
+    drive leaves for SWITCH ON DISABLED instead; a master tests that state itself.)
+    """
+    return (
+        statusword & _QUICK_STOP_MASK == _QUICK_STOP_VALUE and statusword & SW_TARGET_REACHED != 0
+    )
 
 
 def state_from_statusword(statusword: int) -> Cia402State:

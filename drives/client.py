@@ -49,14 +49,15 @@ import canopen
 from canopen.objectdictionary import ObjectDictionary
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
+from drives import cob_ids
 from drives.cia402 import (
     COMMAND_CONTROLWORD,
-    SW_TARGET_REACHED,
     Cia402State,
     Command,
     OperationMode,
     controlword_toward,
     next_state,
+    quick_stop_done,
     state_from_statusword,
     supported_modes,
 )
@@ -70,13 +71,13 @@ __all__ = [
     "DEFAULT_DRIVE_TPDOS",
     "DEFAULT_ENCODER_TPDOS",
     "DriveClient",
-    "DriveConfig",
+    "DriveStartup",
     "EncoderClient",
-    "EncoderConfig",
+    "EncoderStartup",
     "Feedback",
     "Identity",
     "NodeClient",
-    "NodeConfig",
+    "NodeStartup",
     "PdoConfig",
     "Setpoint",
 ]
@@ -184,8 +185,8 @@ class PdoConfig:
     inhibit_time_100us : int
         TPDO inhibit time (0: none).
     cob_id : int or None
-        11-bit CAN-ID; None: the pre-defined connection set (RPDO n: 0x100 + 0x100 n + node id,
-        TPDO n: 0x80 + 0x100 n + node id, n <= 4).
+        11-bit CAN-ID; None: the pre-defined connection set of :mod:`drives.cob_ids` (RPDO n:
+        0x100 + 0x100 n + node id, TPDO n: 0x80 + 0x100 n + node id, n <= 4).
     """
 
     signals: tuple[str, ...]
@@ -219,6 +220,11 @@ class PdoConfig:
         """The mapped entries."""
         return [PdoEntry.signal(name) for name in self.signals]
 
+    @property
+    def size(self) -> int:
+        """Data length of the PDO's frame (bytes): the mapped bits, rounded up to whole bytes."""
+        return (sum(e.bits for e in self.entries()) + 7) // 8
+
 
 #: RPDO1 = controlword + target torque (32 bits), synchronous; the emulated drive's default too.
 DEFAULT_DRIVE_RPDOS: tuple[PdoConfig | None, ...] = (PdoConfig(("controlword", "target_torque")),)
@@ -241,7 +247,7 @@ class Identity:
 
 
 @dataclass(frozen=True, slots=True)
-class NodeConfig:
+class NodeStartup:
     """Start-up configuration of one node, common to drives and encoders.
 
     Attributes
@@ -325,7 +331,7 @@ class NodeConfig:
 
 
 @dataclass(frozen=True, slots=True)
-class DriveConfig(NodeConfig):
+class DriveStartup(NodeStartup):
     """Start-up configuration of a CiA 402 drive.
 
     Attributes
@@ -344,7 +350,7 @@ class DriveConfig(NodeConfig):
     fault_reaction_option: int | None = None
 
     def __post_init__(self) -> None:
-        NodeConfig.__post_init__(self)
+        NodeStartup.__post_init__(self)
         if self.mode not in OperationMode.__members__.values():
             raise ConfigError(f"mode (={self.mode!r}) is not a CiA 402 mode of operation")
         for name, high in (
@@ -358,7 +364,7 @@ class DriveConfig(NodeConfig):
 
 
 @dataclass(frozen=True, slots=True)
-class EncoderConfig(NodeConfig):
+class EncoderStartup(NodeStartup):
     """Start-up configuration of a CiA 406 encoder."""
 
     tpdos: tuple[PdoConfig | None, ...] = DEFAULT_ENCODER_TPDOS
@@ -399,7 +405,7 @@ class NodeClient:
     ----------
     network : canopen.Network
         Connected network the caller owns (its bus, its notifier).
-    config : NodeConfig
+    config : NodeStartup
         What to configure.
     object_dictionary : str, Path or ObjectDictionary, optional
         The node's EDS for canopen's convenience API (``client.node.sdo[...]``); the client
@@ -411,7 +417,7 @@ class NodeClient:
     def __init__(
         self,
         network: canopen.Network,
-        config: NodeConfig,
+        config: NodeStartup,
         *,
         object_dictionary: str | Path | ObjectDictionary | None = None,
     ) -> None:
@@ -425,12 +431,12 @@ class NodeClient:
         self._tx: dict[int, _Tx] = {}
         for number, cfg in enumerate(config.tpdos, 1):
             if cfg is not None:
-                cob = cfg.cob_id if cfg.cob_id is not None else 0x80 + 0x100 * number + nid
+                cob = cfg.cob_id if cfg.cob_id is not None else cob_ids.tpdo(nid, number)
                 codec = PdoCodec(f"TPDO{number} of node {nid}", cfg.entries())
                 self._rx[cob] = _Rx(number, codec, codec.names)
         for number, cfg in enumerate(config.rpdos, 1):
             if cfg is not None:
-                cob = cfg.cob_id if cfg.cob_id is not None else 0x100 + 0x100 * number + nid
+                cob = cfg.cob_id if cfg.cob_id is not None else cob_ids.rpdo(nid, number)
                 codec = PdoCodec(f"RPDO{number} of node {nid}", cfg.entries())
                 self._tx[number] = _Tx(number, cob, codec, _getter(codec.names))
 
@@ -633,7 +639,7 @@ class NodeClient:
         if cfg.cob_id is not None:
             cob = cfg.cob_id
         else:
-            cob = (0x100 if receive else 0x80) + 0x100 * number + nid
+            cob = cob_ids.rpdo(nid, number) if receive else cob_ids.tpdo(nid, number)
         self.write(comm, 2, cfg.transmission_type, _U8)
         if not receive:
             self._write_optional(comm, 3, cfg.inhibit_time_100us, "inhibit time")
@@ -662,7 +668,7 @@ class NodeClient:
             entries = self.read(0x1016, 0, _U8)
             if entries < 1:
                 raise ProtocolError(f"node {cfg.node_id}: 0x1016 has no consumer heartbeat entry")
-            assert cfg.master_node_id is not None  # checked by NodeConfig
+            assert cfg.master_node_id is not None  # checked by NodeStartup
             self.write(0x1016, 1, (cfg.master_node_id << 16) | cfg.consumer_heartbeat_ms, _U32)
         if cfg.sync_period_us is not None:
             self.write(0x1006, 0, cfg.sync_period_us, _U32)
@@ -730,12 +736,12 @@ class DriveClient(NodeClient):
     """Master-side client of a CiA 402 drive (see the module docstring)."""
 
     PROFILE: ClassVar[int] = 402
-    config: DriveConfig
+    config: DriveStartup
 
     def __init__(
         self,
         network: canopen.Network,
-        config: DriveConfig,
+        config: DriveStartup,
         *,
         object_dictionary: str | Path | ObjectDictionary | None = None,
     ) -> None:
@@ -869,9 +875,7 @@ class DriveClient(NodeClient):
         while True:
             statusword = self.read_statusword()
             state = state_from_statusword(statusword)
-            if state is Cia402State.SWITCH_ON_DISABLED or (
-                state is Cia402State.QUICK_STOP_ACTIVE and statusword & SW_TARGET_REACHED
-            ):
+            if state is Cia402State.SWITCH_ON_DISABLED or quick_stop_done(statusword):
                 return state
             if state is Cia402State.FAULT:
                 return state
@@ -896,7 +900,7 @@ class EncoderClient(NodeClient):
     """Master-side client of a CiA 406 encoder."""
 
     PROFILE: ClassVar[int] = 406
-    config: EncoderConfig
+    config: EncoderStartup
 
     def read_position(self) -> int:
         """0x6004 by SDO (measuring units)."""

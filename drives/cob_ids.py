@@ -21,12 +21,16 @@ the bus ask this module; nothing else computes a COB-ID.
 from __future__ import annotations
 
 __all__ = [
+    "MAX_NODE_ID",
     "NMT",
     "SYNC",
     "emcy",
     "heartbeat",
     "node_of_emcy",
     "node_of_heartbeat",
+    "node_of_rpdo",
+    "node_of_sdo_request",
+    "node_of_sdo_response",
     "node_of_tpdo",
     "rpdo",
     "sdo_request",
@@ -34,9 +38,12 @@ __all__ = [
     "tpdo",
 ]
 
+#: NMT module control (data: command, node id)
 NMT = 0x000
+#: SYNC
 SYNC = 0x080
 _EMCY, _HEARTBEAT, _SDO_TX, _SDO_RX = 0x080, 0x700, 0x580, 0x600
+#: node ids are 1..MAX_NODE_ID
 MAX_NODE_ID = 127
 
 
@@ -88,3 +95,18 @@ def node_of_heartbeat(cob_id: int) -> int | None:
 def node_of_tpdo(cob_id: int, number: int = 1) -> int | None:
     """The node whose TPDO ``number`` has the default ``cob_id``, else None."""
     return _node(cob_id, tpdo(0, number))
+
+
+def node_of_rpdo(cob_id: int, number: int = 1) -> int | None:
+    """The node whose RPDO ``number`` has the default ``cob_id``, else None."""
+    return _node(cob_id, rpdo(0, number))
+
+
+def node_of_sdo_request(cob_id: int) -> int | None:
+    """The node an SDO request with ``cob_id`` (0x601..0x67F) goes to, else None."""
+    return _node(cob_id, _SDO_RX)
+
+
+def node_of_sdo_response(cob_id: int) -> int | None:
+    """The node an SDO response with ``cob_id`` (0x581..0x5FF) comes from, else None."""
+    return _node(cob_id, _SDO_TX)

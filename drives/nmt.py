@@ -1,4 +1,9 @@
-"""CiA 301 network management: states, commands and the fixed COB-IDs, shared by both sides."""
+"""CiA 301 network management: states, commands and the frames of the network services.
+
+Shared by both sides. The frames a master produces are built here: NMT module control
+(:func:`nmt_message`), its heartbeat (:func:`heartbeat_message`) and SYNC (:func:`sync_message`);
+their COB-IDs come from :mod:`drives.cob_ids`.
+"""
 
 from __future__ import annotations
 
@@ -9,6 +14,7 @@ import can
 from drives import cob_ids
 
 __all__ = [
+    "ALL_NODES",
     "BOOTUP_STATE",
     "NMT_COB_ID",
     "NmtCommand",
@@ -16,12 +22,15 @@ __all__ = [
     "heartbeat_cob_id",
     "heartbeat_message",
     "nmt_message",
+    "sync_message",
 ]
 
 #: COB-ID of NMT module control (master -> slaves): data ``[command, node_id]``, node 0 = all.
 NMT_COB_ID = cob_ids.NMT
 #: Heartbeat state byte of the boot-up message.
 BOOTUP_STATE = 0x00
+#: The node id of NMT module control that addresses every node.
+ALL_NODES = 0
 
 
 class NmtState(IntEnum):
@@ -49,7 +58,7 @@ def heartbeat_cob_id(node_id: int) -> int:
 
 
 def nmt_message(command: NmtCommand, node_id: int) -> can.Message:
-    """The NMT frame ``000#<command><node_id>`` (node_id 0 addresses every node)."""
+    """The NMT frame ``000#<command><node_id>`` (:data:`ALL_NODES`, 0, addresses every node)."""
     return can.Message(
         arbitration_id=NMT_COB_ID, data=bytes((command, node_id)), is_extended_id=False
     )
@@ -63,3 +72,8 @@ def heartbeat_message(node_id: int, state: NmtState, timestamp: float = 0.0) -> 
         is_extended_id=False,
         timestamp=timestamp,
     )
+
+
+def sync_message() -> can.Message:
+    """The SYNC frame ``080#`` (no data: the bench's SYNC has no counter, 0x1019 = 0)."""
+    return can.Message(arbitration_id=cob_ids.SYNC, data=b"", is_extended_id=False)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import can
 
+from drives import cob_ids
 from hil.core.errors import ProtocolError
 
 __all__ = [
@@ -51,7 +52,8 @@ def format_frame(msg: can.Message) -> str:
 
 def sdo_upload(node_id: int, index: int, subindex: int = 0) -> str:
     """Initiate SDO upload request ``6xx#40 <index LE> <sub> 00000000``."""
-    return f"{0x600 + node_id:03X}#40{index & 0xFF:02X}{index >> 8:02X}{subindex:02X}00000000"
+    request = cob_ids.sdo_request(node_id)
+    return f"{request:03X}#40{index & 0xFF:02X}{index >> 8:02X}{subindex:02X}00000000"
 
 
 def sdo_download(node_id: int, index: int, subindex: int, value: int, size: int) -> str:
@@ -59,18 +61,18 @@ def sdo_download(node_id: int, index: int, subindex: int, value: int, size: int)
     command = 0x23 | ((4 - size) << 2)
     data = (value % (1 << (8 * size))).to_bytes(size, "little").hex().upper().ljust(8, "0")
     multiplexer = f"{index & 0xFF:02X}{index >> 8:02X}{subindex:02X}"
-    return f"{0x600 + node_id:03X}#{command:02X}{multiplexer}{data}"
+    return f"{cob_ids.sdo_request(node_id):03X}#{command:02X}{multiplexer}{data}"
 
 
 def sdo_abort(node_id: int, index: int, subindex: int, code: int) -> str:
     """The server's abort transfer ``5xx#80 <index LE> <sub> <code LE>``."""
     return (
-        f"{0x580 + node_id:03X}#80{index & 0xFF:02X}{index >> 8:02X}{subindex:02X}"
+        f"{cob_ids.sdo_response(node_id):03X}#80{index & 0xFF:02X}{index >> 8:02X}{subindex:02X}"
         f"{code.to_bytes(4, 'little').hex().upper()}"
     )
 
 
 def emcy_frame(node_id: int, code: int, register: int) -> str:
-    """An EMCY ``0xx#<code LE> <register> 0000000000`` (default COB-ID 0x80 + id)."""
+    """An EMCY ``0xx#<code LE> <register> 0000000000`` on its default COB-ID (0x080 + id)."""
     code_le = code.to_bytes(2, "little").hex().upper()
-    return f"{0x80 + node_id:03X}#{code_le}{register:02X}0000000000"
+    return f"{cob_ids.emcy(node_id):03X}#{code_le}{register:02X}0000000000"

@@ -51,6 +51,7 @@ from canopen.sdo.constants import (
     TOGGLE_BIT,
 )
 
+from drives import cob_ids
 from hil.core.errors import ConfigError
 
 __all__ = ["Key", "ObjectStore", "Value"]
@@ -84,7 +85,7 @@ class _SdoServer(SdoServer):
     """canopen's SDO server with a dispatch that never crashes on a bad request."""
 
     def __init__(self, node: ObjectStore, node_id: int, wire: _Wire) -> None:
-        super().__init__(0x600 + node_id, 0x580 + node_id, node)
+        super().__init__(cob_ids.sdo_request(node_id), cob_ids.sdo_response(node_id), node)
         # duck-typed network: the server only calls send_message
         self.network = cast("canopen.Network", wire)
         self._transfer: str | None = None  # None, "upload" or "download"

@@ -49,6 +49,7 @@ import can
 from canopen.sdo import SdoAbortedError
 from canopen.sdo.constants import ABORT_APPLICATION_DEVICE_STATE, ABORT_INVALID_VALUE
 
+from drives import cob_ids
 from drives.device._emcy import ErrorManager
 from drives.device._pdo import (
     ABORT_INCOMPATIBLE,
@@ -366,7 +367,7 @@ class CanopenNode:
     def _rebuild_dispatch(self) -> None:
         dispatch: dict[int, Callable[[bytes | bytearray, float], None]] = {
             NMT_COB_ID: self._on_nmt,
-            0x600 + self._id: self._on_sdo,
+            cob_ids.sdo_request(self._id): self._on_sdo,
         }
         sync_cob = self._values.get((0x1005, 0))
         if sync_cob is not None:
@@ -472,7 +473,7 @@ class CanopenNode:
         if len(data) != 8:
             self.ignored["SDO length"] += 1
             return
-        self._store.sdo.on_request(0x600 + self._id, data, now)
+        self._store.sdo.on_request(cob_ids.sdo_request(self._id), data, now)
 
     def _on_heartbeat(self, node: int, data: bytes | bytearray, now: float) -> None:
         if len(data) != 1:
@@ -566,7 +567,7 @@ class CanopenNode:
         self._values[(0x1001, 0)] = register
         if self._nmt is not NmtState.PRE_OPERATIONAL and self._nmt is not NmtState.OPERATIONAL:
             return
-        cob = self._values.get((0x1014, 0), 0x80 + self._id)
+        cob = self._values.get((0x1014, 0), cob_ids.emcy(self._id))
         if cob & COB_INVALID:
             return
         self._send_frame(cob & 0x7FF, _EMCY.pack(code, register), self._clock())

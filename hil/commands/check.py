@@ -2,10 +2,11 @@
 
 Beyond what loading checks (unknown keys, types, units' ranges, NaN), it builds every variant's
 plant and controller (so model parameters and controller parameters are checked too) and models the
-bus schedule of one SYNC cycle at the scenario's rate on a 1 Mbit/s wire: the SYNC, each drive's
-RPDO (4 bytes) and TPDO (8 bytes), each encoder's TPDO (4 bytes), plus heartbeats, with worst-case
-bit stuffing. A cycle that cannot fit its period is a problem; a worst-case mean over 80 % is
-noted (the report of a run gives the load of the frames actually sent).
+bus schedule of one SYNC cycle at the scenario's rate on a 1 Mbit/s wire: the frames of the run's
+bus plan (:meth:`hil.processes.bus_plan.BusPlan.cycle_frames`: the SYNC, each drive's RPDO and
+TPDO, each encoder's TPDO, as the controller maps them), plus heartbeats, with worst-case bit
+stuffing. A cycle that cannot fit its period is a problem; a worst-case mean over 80 % is noted
+(the report of a run gives the load of the frames actually sent).
 """
 
 from __future__ import annotations
@@ -17,12 +18,16 @@ from typing import Any
 
 from hil.core.config import Scenario, Variant, load_scenario
 from hil.core.errors import HilError
-from hil.transport.bus_timing import Frame, QueuedFrame, frame_bits, schedule_cycle
+from hil.processes.bus_plan import HEARTBEAT_MS, BusPlan, NodeIds
+from hil.transport.bus_timing import frame_bits, schedule_cycle
 
-__all__ = ["CheckResult", "check_scenario", "cycle_frames", "register"]
+__all__ = ["CheckResult", "check_scenario", "register"]
 
 BITRATE = 1e6
 MEAN_LOAD_LIMIT_PCT = 80.0
+#: heartbeats in one SYNC cycle at worst: the nodes' periods are staggered
+#: (:data:`hil.processes.bus_plan.NODE_HEARTBEAT_MS`), so they rarely share a cycle
+HEARTBEATS_PER_CYCLE = 2
 
 
 @dataclass
@@ -36,19 +41,6 @@ class CheckResult:
         return not self.problems
 
 
-def cycle_frames(n_drives: int, n_encoders: int) -> list[QueuedFrame]:
-    """One SYNC cycle of the bench's default PDO set, worst-case data (all ones)."""
-    frames = [QueuedFrame(Frame(0x080), "master")]
-    for k in range(n_drives):
-        nid = k + 1
-        frames.append(QueuedFrame(Frame(0x200 + nid, b"\xff" * 4), "master"))
-        frames.append(QueuedFrame(Frame(0x180 + nid, b"\xff" * 8), f"node {nid}"))
-    for e in range(n_encoders):
-        nid = n_drives + e + 1
-        frames.append(QueuedFrame(Frame(0x180 + nid, b"\xff" * 4), f"node {nid}"))
-    return frames
-
-
 def _check_variant(v: Variant, result: CheckResult) -> None:
     from controllers.build import build_controller
     from plant_emulator.build import build_plant
@@ -59,18 +51,20 @@ def _check_variant(v: Variant, result: CheckResult) -> None:
     except HilError as err:
         result.problems.append(f"variant {v.name!r}: {err}")
         return
-    n_act, n_pas = len(plant.mechanism.actuated), len(plant.mechanism.passive)
     period = v.control.period_s
-    sched = schedule_cycle(
-        cycle_frames(n_act, n_pas), bitrate=BITRATE, period=period, worst_case=True
+    plan = BusPlan(
+        NodeIds.for_plant(len(plant.mechanism.actuated), len(plant.mechanism.passive)), period
     )
-    # heartbeats: every node and the master once per ~100 ms, staggered (at most two per cycle)
-    hb_bits = frame_bits(Frame(0x701, b"\x05"), worst_case=True)
-    nodes = n_act + n_pas + 1
-    mean_pct = 100 * (sched.bus_time + nodes * hb_bits / BITRATE * period / 0.1) / period
-    peak_pct = 100 * (sched.bus_time + 2 * hb_bits / BITRATE) / period
+    frames = plan.cycle_frames()
+    sched = schedule_cycle(frames, bitrate=BITRATE, period=period, worst_case=True)
+    # heartbeats: every node and the master once per ~HEARTBEAT_MS, staggered
+    hb_bits = frame_bits(plan.heartbeat_frame(), worst_case=True)
+    nodes = len(plan.nodes.all) + 1
+    hb_period = HEARTBEAT_MS / 1000
+    mean_pct = 100 * (sched.bus_time + nodes * hb_bits / BITRATE * period / hb_period) / period
+    peak_pct = 100 * (sched.bus_time + HEARTBEATS_PER_CYCLE * hb_bits / BITRATE) / period
     result.notes.append(
-        f"variant {v.name!r}: {len(cycle_frames(n_act, n_pas))} frames per SYNC cycle at "
+        f"variant {v.name!r}: {len(frames)} frames per SYNC cycle at "
         f"{v.control.rate_hz:g} Hz, worst-case load {peak_pct:.1f} % of the period "
         f"(mean {mean_pct:.1f} %) on a 1 Mbit/s wire"
     )

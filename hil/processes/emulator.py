@@ -64,10 +64,12 @@ import can
 import numpy as np
 
 from drives.cia402 import Cia402State, OperationMode
+from drives.cob_ids import SYNC as SYNC_COB_ID
 from drives.device import Cia402Drive, Cia406Encoder
 from drives.process_image import Actuals, DriveCommand, EncoderActuals
 from hil.core.config import Variant
 from hil.core.errors import ConfigError
+from hil.processes.bus_plan import NodeIds
 from hil.processes.clock import RealtimeSettings, SimClock, realtime_settings, restore_settings
 from hil.transport.bus import LOCKSTEP_POLL_US, recv_polling
 from hil.transport.bus_load import CycleLoad, cycle_loads
@@ -87,9 +89,7 @@ __all__ = [
     "ENCODER_RANGE_REVS",
     "SYNC_WATCHDOG_S",
     "Emulator",
-    "NodeLayout",
     "drive_loop_gains",
-    "node_layout",
 ]
 
 log = logging.getLogger("hil.emulate")
@@ -98,24 +98,10 @@ Mode = Literal["realtime", "lockstep"]
 
 #: revolutions the emulated CiA 406 encoder counts before it wraps (0x6502)
 ENCODER_RANGE_REVS = 2048
-SYNC_COB_ID = 0x080
 #: lockstep: wall seconds without a SYNC, a power stage on, before simulated time runs by itself
 SYNC_WATCHDOG_S = 2.0
 #: realtime: how often the nodes' time-based services run (s)
 TICK_S = 1e-3
-
-
-@dataclass(frozen=True)
-class NodeLayout:
-    """Node ids of a plant on the bus: drives in actuated order, then the passive encoders."""
-
-    drives: tuple[int, ...]
-    encoders: tuple[int, ...]
-    master: int = 100
-
-
-def node_layout(n_act: int, n_passive: int) -> NodeLayout:
-    return NodeLayout(tuple(range(1, n_act + 1)), tuple(range(n_act + 1, n_act + n_passive + 1)))
 
 
 def drive_parameters(drive: ServoDrive | IdealTorqueDrive) -> dict[Any, Any]:
@@ -244,7 +230,8 @@ class Emulator:
         self.x = initial_state(self.plant, variant.plant)
         self.period = variant.control.period_s
         mech = self.plant.mechanism
-        self.layout = node_layout(len(mech.actuated), len(mech.passive))
+        #: the node ids it hosts (the bus plan's, :mod:`hil.processes.bus_plan`)
+        self.ids = NodeIds.for_plant(len(mech.actuated), len(mech.passive))
         self.sim = SimClock()
         self.now: Callable[[], float] = self.sim if mode == "lockstep" else time.monotonic
         self._t_phys = self.now()
@@ -271,7 +258,7 @@ class Emulator:
             for d, j in zip(self.plant.drives, mech.actuated, strict=True)
         ]
         self.drives: list[Cia402Drive] = []
-        for k, (nid, d) in enumerate(zip(self.layout.drives, self.plant.drives, strict=True)):
+        for k, (nid, d) in enumerate(zip(self.ids.drives, self.plant.drives, strict=True)):
             self.drives.append(
                 Cia402Drive(
                     nid,
@@ -290,7 +277,7 @@ class Emulator:
                 sample=partial(self._sample_encoder, j, cpr),
                 parameters=encoder_parameters(cpr),
             )
-            for nid, j in zip(self.layout.encoders, mech.passive, strict=True)
+            for nid, j in zip(self.ids.encoders, mech.passive, strict=True)
         ]
         self.nodes = [*self.drives, *self.encoders]
         self._u = np.zeros(len(self.plant.drives))  # torque commands applied in the last sub-step

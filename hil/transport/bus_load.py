@@ -3,6 +3,9 @@
 Used off the hot path: the emulator keeps each cycle's frames (identifier, data, 29-bit flag) and
 measures them at the end of a run; the report does the same from the frames log, where every
 node's frames are. Frame lengths are cached by content: a bench's frames repeat.
+
+The transport knows no protocol: where a stream is split into SYNC cycles, the caller names the
+SYNC's COB-ID (``drives.cob_ids.SYNC`` on this bench).
 """
 
 from __future__ import annotations
@@ -16,8 +19,6 @@ import can
 from hil.transport.bus_timing import Frame, frame_bits
 
 __all__ = ["CycleLoad", "cycle_loads", "frames_by_cycle", "wire_bits"]
-
-SYNC_COB_ID = 0x080
 
 
 @dataclass(frozen=True)
@@ -48,16 +49,31 @@ def cycle_loads(
     return out
 
 
-def frames_by_cycle(messages: Iterable[can.Message]) -> list[list[tuple[int, bytes, bool]]]:
-    """Split a frame stream into SYNC cycles (each starting with its SYNC and ending before the
-    next); frames before the first SYNC (start-up) and after the last SYNC cycle (shutdown, no
-    period to fit in) are dropped."""
+def frames_by_cycle(
+    messages: Iterable[can.Message], *, sync_id: int
+) -> list[list[tuple[int, bytes, bool]]]:
+    """Split a frame stream into SYNC cycles.
+
+    Parameters
+    ----------
+    messages : iterable of can.Message
+        The frames in bus order.
+    sync_id : int
+        The 11-bit COB-ID of SYNC (``drives.cob_ids.SYNC``).
+
+    Returns
+    -------
+    list of list of (int, bytes, bool)
+        Each cycle's frames as ``(id, data, extended)``, starting with its SYNC and ending before
+        the next; frames before the first SYNC (start-up) and after the last SYNC cycle
+        (shutdown, no period to fit in) are dropped, and so are error and remote frames.
+    """
     cycles: list[list[tuple[int, bytes, bool]]] = []
     for m in messages:
         if m.is_error_frame or m.is_remote_frame:
             continue
         key = (m.arbitration_id, bytes(m.data), m.is_extended_id)
-        if m.arbitration_id == SYNC_COB_ID and not m.is_extended_id:
+        if m.arbitration_id == sync_id and not m.is_extended_id:
             cycles.append([key])
         elif cycles:
             cycles[-1].append(key)

@@ -32,6 +32,7 @@ import can
 import canopen
 import pytest
 
+from drives import cob_ids
 from drives.device import CanopenNode
 from drives.trace import format_frame, parse_frame, sdo_download, sdo_upload
 from hil.testing import socketcan_spec
@@ -188,7 +189,7 @@ class Bench:
 
     def _sdo(self, node: int, request: str) -> bytes:
         answers = self.exchange(request)
-        prefix = f"{0x580 + node:03X}#"
+        prefix = f"{cob_ids.sdo_response(node):03X}#"
         sdo = [a for a in answers if a.startswith(prefix)]
         self.other = [a for a in answers if not a.startswith(prefix)]
         assert len(sdo) == 1, f"expected one SDO response to {request}, got {answers}"

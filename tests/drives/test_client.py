@@ -10,12 +10,13 @@ import can
 import canopen
 import pytest
 
+from drives import cob_ids
 from drives.cia402 import Cia402State, OperationMode, controlword_toward
 from drives.client import (
     DriveClient,
-    DriveConfig,
+    DriveStartup,
     EncoderClient,
-    EncoderConfig,
+    EncoderStartup,
     Feedback,
     Identity,
     PdoConfig,
@@ -45,23 +46,23 @@ def test_pdo_config_checks() -> None:
 
 def test_node_config_checks() -> None:
     with pytest.raises(ConfigError, match=r"node_id \(=128\)"):
-        DriveConfig(128)
+        DriveStartup(128)
     with pytest.raises(ConfigError, match=r"rpdos\[0\] \(PDO 1\) maps statusword"):
-        DriveConfig(DRIVE, rpdos=(PdoConfig(("statusword",)),))
+        DriveStartup(DRIVE, rpdos=(PdoConfig(("statusword",)),))
     with pytest.raises(ConfigError, match=r"tpdos\[1\] \(PDO 2\) maps controlword"):
-        DriveConfig(DRIVE, tpdos=(None, PdoConfig(("controlword",))))
+        DriveStartup(DRIVE, tpdos=(None, PdoConfig(("controlword",))))
     with pytest.raises(ConfigError, match="master_node_id"):
-        DriveConfig(DRIVE, consumer_heartbeat_ms=100)
+        DriveStartup(DRIVE, consumer_heartbeat_ms=100)
     with pytest.raises(ConfigError, match=r"PDO 5\) needs an explicit cob_id"):
-        DriveConfig(DRIVE, tpdos=(None, None, None, None, PdoConfig(("statusword",))))
+        DriveStartup(DRIVE, tpdos=(None, None, None, None, PdoConfig(("statusword",))))
     with pytest.raises(ConfigError, match=r"quick_stop_option \(=9\)"):
-        DriveConfig(DRIVE, quick_stop_option=9)
+        DriveStartup(DRIVE, quick_stop_option=9)
     with pytest.raises(ConfigError, match="reset"):
-        DriveConfig(DRIVE, reset="warm")
+        DriveStartup(DRIVE, reset="warm")
 
 
 def test_cyclic_codecs_without_a_bus() -> None:
-    client = DriveClient(canopen.Network(), DriveConfig(DRIVE))
+    client = DriveClient(canopen.Network(), DriveStartup(DRIVE))
     msg = client.encode_rpdo(Setpoint(controlword=0x0F, target_torque=-1000))
     assert (msg.arbitration_id, bytes(msg.data)) == (0x205, b"\x0f\x00\x18\xfc")
     assert not msg.is_extended_id
@@ -90,7 +91,7 @@ def test_cyclic_codecs_without_a_bus() -> None:
 
 
 def test_a_mapped_setpoint_field_must_be_given() -> None:
-    config = DriveConfig(DRIVE, rpdos=(PdoConfig(("controlword", "modes_of_operation")),))
+    config = DriveStartup(DRIVE, rpdos=(PdoConfig(("controlword", "modes_of_operation")),))
     client = DriveClient(canopen.Network(), config)
     with pytest.raises(ProtocolError, match="setpoint has no modes_of_operation"):
         client.encode_rpdo(Setpoint(controlword=0x0F))
@@ -143,14 +144,14 @@ def nodes(pump) -> Iterator[tuple[Cia402Drive, Cia406Encoder, MovingPlant]]:
 
 @pytest.fixture
 def master_heartbeat(network) -> Iterator[None]:
-    task = network.send_periodic(0x700 + MASTER, [NmtState.OPERATIONAL], 0.02)
+    task = network.send_periodic(cob_ids.heartbeat(MASTER), [NmtState.OPERATIONAL], 0.02)
     yield
     task.stop()
 
 
 def test_drive_client_brings_the_drive_up_and_runs_it(network, nodes, master_heartbeat) -> None:
     drive, _, _ = nodes
-    config = DriveConfig(
+    config = DriveStartup(
         DRIVE,
         mode=OperationMode.CYCLIC_SYNCHRONOUS_POSITION,
         rpdos=(PdoConfig(("controlword", "target_position")),),
@@ -210,7 +211,7 @@ def test_drive_client_brings_the_drive_up_and_runs_it(network, nodes, master_hea
 
 
 def test_walking_a_faulted_drive_times_out_naming_the_error(network, nodes) -> None:
-    client = DriveClient(network, DriveConfig(DRIVE, state_timeout_s=0.3))
+    client = DriveClient(network, DriveStartup(DRIVE, state_timeout_s=0.3))
     client.start_up(operational=False)
     client.write(0x2001, 0, 0x2310, 0x0006)  # fault injection
     with pytest.raises(BusTimeoutError, match=r"still FAULT .* error code 0x603F = 0x2310"):
@@ -221,21 +222,21 @@ def test_walking_a_faulted_drive_times_out_naming_the_error(network, nodes) -> N
 
 
 def test_identity_and_profile_are_checked(network, nodes) -> None:
-    wrong = DriveConfig(DRIVE, identity=Identity(vendor_id=0x48494C00, product_code=0x999))
+    wrong = DriveStartup(DRIVE, identity=Identity(vendor_id=0x48494C00, product_code=0x999))
     with pytest.raises(ProtocolError, match="product_code is 0x00000402, expected 0x00000999"):
         DriveClient(network, wrong).start_up()
     with pytest.raises(ProtocolError, match="device type 0x00020196 is CiA 406, expected CiA 402"):
-        DriveClient(network, DriveConfig(ENCODER, tpdos=(), rpdos=())).start_up()
+        DriveClient(network, DriveStartup(ENCODER, tpdos=(), rpdos=())).start_up()
 
 
 def test_unsupported_mode_is_refused(network, nodes) -> None:
-    config = DriveConfig(DRIVE, mode=OperationMode.PROFILE_POSITION)
+    config = DriveStartup(DRIVE, mode=OperationMode.PROFILE_POSITION)
     with pytest.raises(ProtocolError, match="mode PROFILED POSITION not supported"):
         DriveClient(network, config).start_up()
 
 
 def test_encoder_client(network, nodes) -> None:
-    client = EncoderClient(network, EncoderConfig(ENCODER, producer_heartbeat_ms=50))
+    client = EncoderClient(network, EncoderStartup(ENCODER, producer_heartbeat_ms=50))
     client.start_up()
     assert client.read_position() == 2 * 65536 + 16384
     reader = can.BufferedReader()
@@ -252,7 +253,7 @@ def test_encoder_client(network, nodes) -> None:
 def test_controller_style_walk_over_pdos(network, nodes) -> None:
     """The cyclic path: the statusword of each TPDO and controlword_toward, no SDO."""
     drive, _, _ = nodes
-    client = DriveClient(network, DriveConfig(DRIVE, producer_heartbeat_ms=0))
+    client = DriveClient(network, DriveStartup(DRIVE, producer_heartbeat_ms=0))
     client.start_up()
     reader = can.BufferedReader()
     network.notifier.add_listener(reader)

@@ -27,6 +27,7 @@ import canopen
 import numpy as np
 import pytest
 
+from drives import cob_ids
 from drives.trace import format_frame, parse_frame, sdo_download, sdo_upload
 from hil.testing import socketcan_spec
 from hil.transport.bus import BusSpec, open_bus, run_bus_spec
@@ -233,7 +234,7 @@ class Wire:
         """Expedited SDO download; fails the test unless it is accepted."""
         answer = self.exchange(sdo_download(node, index, subindex, value, size), count=1)
         mux = f"{index & 0xFF:02X}{index >> 8:02X}{subindex:02X}"
-        assert answer == [f"{0x580 + node:03X}#60{mux}00000000"], (
+        assert answer == [f"{cob_ids.sdo_response(node):03X}#60{mux}00000000"], (
             f"0x{index:04X}:{subindex:02X} = {value} refused by node {node}: {answer}"
         )
 

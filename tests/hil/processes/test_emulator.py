@@ -26,6 +26,9 @@ import numpy as np
 import pytest
 from canopen.profiles.p402 import BaseNode402
 
+from drives import cob_ids
+from drives.cia402 import is_fault
+from drives.nmt import sync_message
 from drives.objects import eds_path
 from hil.core.config import load_scenario
 from hil.processes.emulator import SYNC_WATCHDOG_S, Emulator
@@ -286,7 +289,7 @@ def test_master_heartbeat_loss_switches_the_drives_off_on_time(
                 wire.send("201#0F006400", "202#0F006400", "203#0F006400")  # 100 per mille
             wire.send("080#")
             if k in (0, 10):  # the master's last heartbeats, handled at rows 0 and 10
-                wire.send(f"{0x700 + MASTER:03X}#05")
+                wire.send(f"{cob_ids.heartbeat(MASTER):03X}#05")
             tpdo3, before = wire.wait_for("183#")
             cycles.append([*before, tpdo3])
     finally:
@@ -338,7 +341,7 @@ def test_sync_loss_in_lockstep_lets_simulated_time_run_on(
                 emcy.append(text[:3])
         waited = time.monotonic() - t_last
         deadline = time.monotonic() + 5.0
-        while [wire.sdo_read(n, 0x6041) & 0x4F for n in (1, 2, 3)] != [0x08] * 3:  # FAULT
+        while not all(is_fault(wire.sdo_read(n, 0x6041)) for n in (1, 2, 3)):
             assert time.monotonic() < deadline, "the drives did not reach FAULT"
         assert wire.sdo_read(1, 0x603F) == 0x8100
         torques = [wire.sdo_read(n, 0x6077) for n in (1, 2, 3)]
@@ -375,7 +378,7 @@ def test_sync_loss_in_realtime(start_emulator, bus_spec: BusSpec) -> None:
             wire.sdo_write(node, 0x1006, 0, 50_000, 4)
             wire.sdo_write(node, 0x1029, 1, 1, 1)  # stay OPERATIONAL: the TPDOs go on
         wire.enable_cst(1, 2, 3)
-        sync = can.Message(arbitration_id=0x080, is_extended_id=False)
+        sync = sync_message()
         for _ in range(10):  # SYNC every 10 ms (the last one's send time is what counts)
             wire.send(sync)
             t_last = time.monotonic()
@@ -386,7 +389,7 @@ def test_sync_loss_in_realtime(start_emulator, bus_spec: BusSpec) -> None:
             if text.endswith("#0081110000000000"):
                 emcy[text[:3]] = time.monotonic() - t_last
         deadline = time.monotonic() + 5.0
-        while [wire.sdo_read(n, 0x6041) & 0x4F for n in (1, 2, 3)] != [0x08] * 3:  # FAULT
+        while not all(is_fault(wire.sdo_read(n, 0x6041)) for n in (1, 2, 3)):
             assert time.monotonic() < deadline, "the drives did not reach FAULT"
         torques = [wire.sdo_read(n, 0x6077) for n in (1, 2, 3)]
     finally:
@@ -409,12 +412,14 @@ def test_sync_loss_in_realtime(start_emulator, bus_spec: BusSpec) -> None:
 def _sender(msg: can.Message) -> str:
     """Who sent a frame, from its COB-ID: "master" (NMT, SYNC, RPDOs, SDO requests, the master's
     heartbeat) or "nodes" (EMCY, TPDOs, SDO responses, the nodes' heartbeats)."""
-    function = msg.arbitration_id >> 7
-    if msg.arbitration_id == 0x700 + MASTER:
+    cob = msg.arbitration_id
+    if cob in (cob_ids.NMT, cob_ids.SYNC, cob_ids.heartbeat(MASTER)):
         return "master"
-    if msg.arbitration_id == 0x080:
+    if cob_ids.node_of_sdo_request(cob) is not None:
         return "master"
-    return "master" if function in (0, 4, 6, 8, 10, 12) else "nodes"
+    if any(cob_ids.node_of_rpdo(cob, n) is not None for n in (1, 2, 3, 4)):
+        return "master"
+    return "nodes"
 
 
 def _lockstep_run(scenario: Path, spec: BusSpec, workdir: Path, start_emulator) -> dict[str, Any]:
@@ -483,7 +488,9 @@ def test_two_lockstep_runs_give_identical_frames(
         np.testing.assert_array_equal(a["control"][key], b["control"][key], err_msg=key)
     assert len(a["truth"]["t"]) >= 200  # the run, then the controller's safe stop
     # the bus load the emulator measured is the load of the recorded frames
-    recorded = sum(wire_bits(*f) for c in frames_by_cycle(a["frames"]) for f in c)
+    recorded = sum(
+        wire_bits(*f) for c in frames_by_cycle(a["frames"], sync_id=cob_ids.SYNC) for f in c
+    )
     assert sum(a["load"]["bits"]) == recorded
 
 

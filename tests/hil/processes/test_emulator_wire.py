@@ -18,6 +18,7 @@ import can
 import canopen
 import pytest
 
+from drives import cob_ids
 from drives.objects import eds_path
 from drives.trace import sdo_upload
 from hil.core.config import load_scenario
@@ -309,10 +310,11 @@ def test_29_bit_lookalikes_are_ignored(wire: Wire) -> None:
     assert wire.exchange("00000000#8201") == []  # 29-bit "NMT reset"
     rtr = can.Message(arbitration_id=0x601, is_extended_id=False, is_remote_frame=True, dlc=8)
     assert wire.exchange(rtr) == []
-    wire.send(f"{0x700 + MASTER:03X}#05")  # the master's heartbeat, once: monitoring starts
+    # the master's heartbeat, once: monitoring starts
+    wire.send(f"{cob_ids.heartbeat(MASTER):03X}#05")
     emcy_at = []
     for k in range(1, 26):  # 25 ms of simulated time, fed only 29-bit heartbeat lookalikes
-        wire.send(f"00000{0x700 + MASTER:03X}#05", "080#")
+        wire.send(f"00000{cob_ids.heartbeat(MASTER):03X}#05", "080#")
         _, before = wire.wait_for("181#")
         if "081#3081110000000000" in before:
             emcy_at.append(k)
@@ -328,7 +330,7 @@ def test_master_heartbeat_loss_takes_the_configured_reaction_in_simulated_time(w
     wire.sdo_write(2, 0x6007, 0, 2, 2)
     wire.enable_cst(2)
     wire.exchange("080#")
-    wire.send(f"{0x700 + MASTER:03X}#05")  # at the time of the last SYNC
+    wire.send(f"{cob_ids.heartbeat(MASTER):03X}#05")  # at the time of the last SYNC
     states = []
     for k in range(1, 53):
         wire.send("080#")

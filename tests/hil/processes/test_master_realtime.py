@@ -17,12 +17,13 @@ from pathlib import Path
 
 import can
 
+from drives import cob_ids
 from hil.transport.bus import BusSpec, open_bus
 
 from .conftest import MOTOR_STEP, EmulatorProcess, spec_of
 
 RATE_HZ = 50.0  # a 20 ms period: the TPDO deadline is at 12 ms (0.6 of the period)
-DRIVE_TPDO1 = 0x181  # motor step: one drive, node 1; TPDO1 = statusword, position, torque
+DRIVE_TPDO1 = cob_ids.tpdo(1)  # motor step: one drive, node 1; TPDO1 = statusword, position, torque
 FAULT_TPDO = struct.pack("<HiH", 0x0008, 0, 0)  # statusword FAULT
 
 
@@ -32,7 +33,7 @@ def _inject_after_each_deadline(spec: BusSpec, stop: threading.Event, sent: list
     with open_bus(spec) as bus:
         while not stop.is_set():
             msg = bus.recv(0.1)
-            if msg is None or msg.arbitration_id != 0x080:
+            if msg is None or msg.arbitration_id != cob_ids.SYNC:
                 continue
             # on the SYNC's own receive stamp (wall clock): at 0.75 of the period, and never
             # past 0.85 (a frame sent after the next SYNC would rightly count as its TPDO)
