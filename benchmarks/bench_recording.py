@@ -122,7 +122,7 @@ def _columns(rec: rr.RecordingStream, variant: Any, tr: Any, batch: int | None) 
 def per_cycle(scenario: str, repeat: int, out: Path) -> None:
     sc = load_scenario(SCENARIOS / scenario)
     v = sc.variants[0]
-    tr, _ = run_variant(v)
+    tr = run_variant(v).trace
     m = len(tr.t)
     ways = {
         "entity by entity (in the loop)": lambda rec: _entity_by_entity(rec, v, tr),

@@ -21,7 +21,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -33,6 +33,10 @@ __all__ = [
     "Controller",
     "JointStates",
     "PlantInfo",
+    "ReferenceFunction",
+    "Regulating",
+    "TipPath",
+    "Tracking",
     "load_controller_class",
     "wrap_angle",
 ]
@@ -41,6 +45,42 @@ __all__ = [
 def wrap_angle(a: FloatArray | float) -> Any:
     """Wrap angles (rad) into ``[-π, π)``; used for every angle error."""
     return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+class ReferenceFunction(Protocol):
+    """``r(t)``: the target (rad) of each controlled joint at time ``t`` (s), shape ``(k,)``.
+
+    :class:`controllers.reference.Reference` is one; it also evaluates all times at once
+    (``series(t)``, shape ``(len(t), k)``), which the recordings and plots use where offered.
+    """
+
+    def __call__(self, t: float) -> FloatArray: ...
+
+
+@runtime_checkable
+class Tracking(Protocol):
+    """A law that follows a reference: ``reference`` for the coordinates ``joints`` (indices
+    into :attr:`PlantInfo.joint_names`; a law without ``joints`` controls the actuated ones)."""
+
+    reference: ReferenceFunction
+
+
+@runtime_checkable
+class Regulating(Protocol):
+    """A law that holds an equilibrium ``q_eq`` (rad, every coordinate), reached through wrapped
+    angle errors (``q_eq`` and ``q_eq ± 2π`` are the same target), as the LQR does."""
+
+    q_eq: FloatArray
+
+
+@runtime_checkable
+class TipPath(Protocol):
+    """A reference given in task space: the tool tip's pose ``(x, y, ψ)`` (m, m, rad) at times
+    ``t`` (s), shape ``(len(t), 3)``, defined between the first and last ``waypoint_times``."""
+
+    waypoint_times: FloatArray
+
+    def pose(self, t: FloatArray) -> FloatArray: ...
 
 
 @dataclass(frozen=True)
@@ -123,9 +163,11 @@ class Controller(ABC):
         Law-specific parameters (from the scenario's ``[controller.params]`` table).
 
     Subclasses override :meth:`_compute` (and :meth:`reset` if they keep state). A law that
-    follows a reference may expose it as ``self.reference`` (a
+    follows a reference exposes it as :class:`Tracking` says (``self.reference``, a
     :class:`controllers.reference.Reference`, one value per controlled joint, and ``self.joints``
-    the indices it controls): the step figures of a run are then computed against it.
+    the indices it controls); a regulator its equilibrium as :class:`Regulating` says
+    (``self.q_eq``). The run records what the law followed beside its records, and the figures
+    of the run are computed against it.
     """
 
     #: short name used in reports (``fuzzy_pid``, ``lqr``, ...)

@@ -14,20 +14,19 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
 from hil.core.config import Variant, load_scenario
-from hil.processes.offline import run_variant
+from hil.processes.offline import OfflineRun, run_variant
 from hil.results.figures import figures
-from hil.results.rundir import Trace
 from plant_emulator.mechanisms import Excavator
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 
 
-def run_delayed(v: Variant, compensate: bool) -> tuple[Trace, Any]:
+def run_delayed(v: Variant, compensate: bool) -> OfflineRun:
     """``hil.processes.offline.run_variant`` with each command acting one period late."""
     return run_variant(v, pdo_delay=True, compensate=compensate)
 
@@ -52,7 +51,8 @@ def main() -> None:
     for name in ("excavator_step", "excavator_dig"):
         print(f"== {name}")
         for v in load_scenario(SCENARIOS / f"{name}.toml").variants:
-            tr, c = run_variant(v)
+            run = run_variant(v)
+            tr, c = run.trace, cast(Any, run.law)
             ta = np.degrees([exc.transmission_angles(q).min() for q in tr.q_true])
             r = np.array([c.reference(t) for t in tr.t])
             e0 = np.array([p.e0 for p in c.fuzzy_params])
@@ -69,9 +69,9 @@ def main() -> None:
                         f"kp {p.kp:.1f}, ki {p.ki:.0f}, kd {p.kd:.2f}"
                     )
             for compensate in (True, False):
-                tr_d, c_d = run_delayed(v, compensate)
+                d = run_delayed(v, compensate)
                 what = "predicted" if compensate else "not predicted"
-                for rec in figures(v, tr_d, c_d)[0]:
+                for rec in figures(v, d.trace, d.plant, d.reference)[0]:
                     print(f"   one-period delay, {what}: {_brief(rec)}")
 
 

@@ -6,7 +6,7 @@ import importlib
 
 import numpy as np
 
-from hil.core.config import DriveConfig, PlantConfig
+from hil.core.config import DriveModelConfig, PlantConfig
 from hil.core.errors import ConfigError, ModelError
 from plant_emulator.drive import Drive, IdealTorqueDrive, ServoDrive
 from plant_emulator.mechanisms.base import FloatArray, Mechanism
@@ -34,7 +34,7 @@ def build_mechanism(cfg: PlantConfig) -> Mechanism:
         raise ConfigError(f"plant.mechanism_params: {err}") from err
 
 
-def build_drive(cfg: DriveConfig) -> Drive:
+def build_drive(cfg: DriveModelConfig) -> Drive:
     try:
         if cfg.kind == "ideal":
             return IdealTorqueDrive(

@@ -12,18 +12,15 @@ slower.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING, Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
-from plant_emulator.mechanisms.base import FloatArray
+from plant_emulator.mechanisms.base import FloatArray, Mechanism
 from plant_emulator.mechanisms.gymnast import Gymnast
 from plant_emulator.mechanisms.shaft import Shaft
 
-if TYPE_CHECKING:
-    from plant_emulator.plant import CoupledPlant
-
-__all__ = ["compiled_stepper"]
+__all__ = ["KernelModel", "compiled_stepper", "mechanism_kernel"]
 
 try:  # numba is a dependency; should it be missing, the numpy path serves
     from numba import njit
@@ -127,47 +124,74 @@ def rk4(x, u, h, steps, powered, kind, D, I_link, gk, inertia0, load0, act, serv
 # fmt: on
 
 
-def compiled_stepper(plant: CoupledPlant) -> Stepper | None:
-    """A compiled ``(x, u, h, steps, powered) -> x`` for ``plant``, or None where not offered
-    (numba missing, or a mechanism without a closed-form kernel)."""
-    mech = plant.mechanism
-    if not HAVE_NUMBA or type(mech) not in (Gymnast, Shaft):
+class KernelModel(NamedTuple):
+    """What the compiled step needs of a coupled plant, as plain numbers and arrays.
+
+    Built by :meth:`plant_emulator.plant.CoupledPlant.warm_up` from its own data (this module
+    never reads a plant); the names are those of :func:`derivatives`, the equations those of
+    :mod:`plant_emulator.plant`. Mechanism: ``kind`` 0 (gymnast: ``D`` kg·m², ``I_link`` kg·m²,
+    ``gk`` N·m) or 1 (shaft: ``inertia0`` kg·m², ``load0`` N·m). Drives: ``act`` the actuated
+    coordinate of each drive, ``servo_idx`` / ``ideal_idx`` which drives are servo / ideal, then
+    per servo drive the gear ratio, ``K_T``, ``K_E``, ``K_pi``, ``K_i``, ``R_s``, ``L``, the loop
+    resistance, the current and voltage limits, the back-EMF mapping flag and the standstill
+    gain; per coordinate the reflected rotor inertia ``extra`` (kg·m²) and damping ``damp``
+    (N·m·s/rad); per drive the torque ``limits`` (N·m) of the ideal drives.
+    """
+
+    kind: int
+    D: FloatArray
+    I_link: FloatArray
+    gk: FloatArray
+    inertia0: float
+    load0: float
+    act: Any
+    servo_idx: Any
+    gear: FloatArray
+    KT: FloatArray
+    KE: FloatArray
+    Kpi: FloatArray
+    Ki: FloatArray
+    Rs: FloatArray
+    L: FloatArray
+    Rloop: FloatArray
+    imax: FloatArray
+    vmax: FloatArray
+    backemf: Any
+    k0: FloatArray
+    extra: FloatArray
+    damp: FloatArray
+    ideal_idx: Any
+    limits: FloatArray
+
+
+def mechanism_kernel(
+    mech: Mechanism,
+) -> tuple[int, FloatArray, FloatArray, FloatArray, float, float] | None:
+    """``(kind, D, I_link, gk, inertia0, load0)`` of a mechanism with a compiled kernel, or None
+    (numba missing, or a mechanism without a closed-form kernel: the numpy path serves)."""
+    if not HAVE_NUMBA:
         return None
-    if isinstance(mech, Gymnast):
-        kind, D, I_link, gk = 0, mech._D, mech.I, mech._gk
-        inertia0 = load0 = 0.0
-    else:
-        assert isinstance(mech, Shaft)
-        kind, D, I_link, gk = 1, np.zeros((1, 1)), np.zeros(1), np.zeros(1)
-        inertia0, load0 = float(mech.inertia), float(mech.load_torque)
-    sv = plant._sv
-    args = (
-        kind,
-        np.ascontiguousarray(D, dtype=float),
-        np.asarray(I_link, dtype=float),
-        np.asarray(gk, dtype=float),
-        inertia0,
-        load0,
-        np.asarray(plant.actuated, dtype=np.int64),
-        np.asarray(plant.servo, dtype=np.int64),
-        sv.gear,
-        sv.K_T,
-        sv.K_E,
-        sv.K_pi,
-        sv.K_i,
-        sv.R_s,
-        sv.L,
-        sv.R_loop,
-        sv.i_max,
-        sv.v_max,
-        np.asarray(sv.back_emf, dtype=np.bool_),
-        sv.k0,
-        np.ascontiguousarray(np.diag(plant._extra_inertia)),
-        np.asarray(plant._damping, dtype=float),
-        np.asarray(plant._ideal, dtype=np.int64),
-        np.asarray(plant._limits, dtype=float),
-    )
-    all_on = np.ones(len(plant.drives), dtype=np.bool_)
+    if type(mech) is Gymnast:
+        return (
+            0,
+            np.ascontiguousarray(mech.coupling, dtype=float),
+            np.asarray(mech.I, dtype=float),
+            np.asarray(mech.gravity_moments, dtype=float),
+            0.0,
+            0.0,
+        )
+    if type(mech) is Shaft:
+        z = np.zeros(1)
+        return 1, np.zeros((1, 1)), z, z, float(mech.inertia), float(mech.load_torque)
+    return None
+
+
+def compiled_stepper(model: KernelModel, n_state: int, n_drives: int) -> Stepper:
+    """A compiled ``(x, u, h, steps, powered) -> x``: RK4 over ``steps`` sub-steps of ``h`` s
+    with the torque commands ``u`` (N·m) held, the state laid out as in
+    :mod:`plant_emulator.plant` (``n_state`` entries, ``n_drives`` commands)."""
+    args = tuple(model)
+    all_on = np.ones(n_drives, dtype=np.bool_)
 
     def step(
         x: FloatArray, u: FloatArray, h: float, steps: int, powered: Sequence[bool] | None
@@ -178,5 +202,5 @@ def compiled_stepper(plant: CoupledPlant) -> Stepper | None:
         return out
 
     # load (or compile) the kernel now, at construction, not in the first cycle of a run
-    step(np.zeros(plant.n_state), np.zeros(len(plant.drives)), 1e-4, 1, None)
+    step(np.zeros(n_state), np.zeros(n_drives), 1e-4, 1, None)
     return step

@@ -104,11 +104,40 @@ class CoupledPlant:
         """Load (or compile) the compiled step now rather than in the first step, which a loop
         on a clock cannot afford; returns whether this plant has one."""
         if self._compile:
-            from plant_emulator.fast import compiled_stepper
-
-            self._compiled = compiled_stepper(self)
+            self._compiled = self._compiled_stepper()
             self._compile = False
         return self._compiled is not None
+
+    def _compiled_stepper(self) -> Callable[..., FloatArray] | None:
+        """The compiled step of :mod:`plant_emulator.fast`, handed this plant's numbers."""
+        from plant_emulator import fast
+
+        mech = fast.mechanism_kernel(self.mechanism)
+        if mech is None:
+            return None
+        sv = self._sv
+        model = fast.KernelModel(
+            *mech,
+            act=np.asarray(self.actuated, dtype=np.int64),
+            servo_idx=np.asarray(self.servo, dtype=np.int64),
+            gear=sv.gear,
+            KT=sv.K_T,
+            KE=sv.K_E,
+            Kpi=sv.K_pi,
+            Ki=sv.K_i,
+            Rs=sv.R_s,
+            L=sv.L,
+            Rloop=sv.R_loop,
+            imax=sv.i_max,
+            vmax=sv.v_max,
+            backemf=np.asarray(sv.back_emf, dtype=np.bool_),
+            k0=sv.k0,
+            extra=np.ascontiguousarray(np.diag(self._extra_inertia)),
+            damp=np.asarray(self._damping, dtype=float),
+            ideal_idx=np.asarray(self._ideal, dtype=np.int64),
+            limits=np.asarray(self._limits, dtype=float),
+        )
+        return fast.compiled_stepper(model, self.n_state, len(self.drives))
 
     # -- state helpers ----------------------------------------------------------------------
     def initial_state(self, q: FloatArray, qd: FloatArray | None = None) -> FloatArray:

@@ -31,15 +31,14 @@ def register(sub: Any, name: str, help_text: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.processes.controller import ControllerProcess, NodeIds
-    from hil.processes.emulator import node_layout
+    from hil.processes.bus_plan import NodeIds
+    from hil.processes.controller import ControllerProcess
     from hil.transport.bus import open_bus
     from plant_emulator.build import build_mechanism
 
     stop, scenario, variant, spec = start_child(args, "control")
     mech = build_mechanism(variant.plant)
-    layout = node_layout(len(mech.actuated), len(mech.passive))
-    ids = NodeIds(layout.drives, layout.encoders, layout.master)
+    ids = NodeIds.for_plant(len(mech.actuated), len(mech.passive))
     status = 0
     with open_bus(spec) as bus:
         proc = ControllerProcess(
@@ -76,6 +75,7 @@ class _Recording:
     def __init__(self, args: argparse.Namespace, scenario: str, variant: Any, proc: Any) -> None:
         import numpy as np
 
+        from hil.results.references import LawReference
         from hil.results.rerun_recording import (
             TIMING,
             BatchSender,
@@ -83,9 +83,12 @@ class _Recording:
             drive_names,
             open_for_process,
         )
+        from plant_emulator.build import initial_state
 
-        self.rec = open_for_process(args, scenario, variant)
-        mech = proc.design.mechanism
+        design = proc.design
+        mech = design.mechanism
+        q0 = initial_state(design, variant.plant)[: design.n]
+        self.rec = open_for_process(args, scenario, variant, mech, q0)
         r = proc.records
         self.log: ControllerLog | None = None
 
@@ -94,8 +97,9 @@ class _Recording:
             if self.log is None:
                 if b == 0 or proc.controller is None:
                     return
+                tip_path = LawReference.of(proc.controller, np.zeros(0)).tip_path
                 self.log = ControllerLog(
-                    self.rec, mech.joint_names, drive_names(mech), proc.period, law=proc.controller
+                    self.rec, mech.joint_names, drive_names(mech), proc.period, tip_path=tip_path
                 )
             a = self.log.sent
             if b <= a:
@@ -111,6 +115,7 @@ class _Recording:
                 np.array(r.torque_meas[a:b]),
                 statusword=np.array(r.states[a:b]),
                 timing=timing,
+                law=LawReference.of(proc.controller, np.arange(a, b) * proc.period, tip_path=False),
             )
 
         self.sender = BatchSender(send_new)

@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
             variant, bus, args.mode, sync_watchdog_s=args.sync_watchdog, poll_us=args.poll_us
         )
         emu.pipeline = not args.no_pipeline
-        ids = emu.layout
+        ids = emu.ids
         log.info(
             "plant %s on %s (%s): drives %s, encoders %s",
             variant.plant.mechanism,
@@ -152,9 +152,9 @@ class _Recording:
             open_for_process,
         )
 
-        self.rec = open_for_process(args, scenario, variant)
         plant, n = emu.plant, emu.plant.n
         mech = plant.mechanism
+        self.rec = open_for_process(args, scenario, variant, mech, emu.x[:n].copy())
         self.log = TruthLog(
             self.rec, mech, drive_names(mech), plant.servo, emu.period, q0=emu.x[:n].copy()
         )

@@ -91,6 +91,7 @@ def _rebuild_bus_run(
 ) -> dict[str, Any]:
     from hil.core.errors import ConfigError
     from hil.results.report import build_report
+    from plant_emulator.build import build_plant
 
     path = described.get("scenario_path")
     given = described.get("scenario_path_given")
@@ -114,6 +115,7 @@ def _rebuild_bus_run(
         run_dir,
         scenario,
         variant,
+        build_plant(variant.plant),  # the model of the run, built once, handed down
         mode=str(described.get("mode", "lockstep")),
         bus=str(described.get("bus", "")),
         failure=described.get("failure"),
@@ -126,22 +128,26 @@ def _rebuild_bus_run(
 def _rebuild_offline(
     run_dir: Path, old: dict[str, Any], scenario_path: Path | None
 ) -> dict[str, Any]:
-    from controllers.build import build_controller
     from hil.results.figures import figures
     from hil.results.offline_report import write_run
-    from hil.results.rundir import SCHEMA_VERSION, load_trace
+    from hil.results.references import LawReference
+    from hil.results.rundir import SCHEMA_VERSION, load_trace, reference_file, trace_file
     from plant_emulator.build import build_plant
 
     scenario = _scenario(old.get("scenario_path"), scenario_path, run_dir / "report.json")
     metrics: list[dict[str, Any]] = []
     estimator: list[dict[str, Any]] = []
-    traces = {}
+    traces, references, plants = {}, {}, {}
     for v in scenario.variants:
-        tr = load_trace(run_dir / f"trace_{v.name}.npz")
+        tr = load_trace(run_dir / trace_file(v.name))
         if tr is None:
             continue
         traces[v.name] = tr
-        m, e = figures(v, tr, build_controller(v.controller, build_plant(v.plant)))
+        plants[v.name] = build_plant(v.plant)  # the variant's model, built once, handed down
+        law = LawReference.load(run_dir / reference_file(v.name))
+        if law is not None:
+            references[v.name] = law
+        m, e = figures(v, tr, plants[v.name], law)
         metrics += m
         estimator += e
     report = {
@@ -153,5 +159,5 @@ def _rebuild_offline(
         "estimator": estimator,
         "run_dir": str(run_dir),
     }
-    write_run(run_dir, report, traces, scenario, recording=False)
+    write_run(run_dir, report, traces, references, scenario, plants=plants, recording=False)
     return report

@@ -65,9 +65,10 @@ def run(args: argparse.Namespace) -> int:
     from hil.processes.offline import simulate
     from hil.processes.supervisor import RunPlan, Supervisor
     from hil.results.report import build_report
-    from hil.results.rundir import OFFLINE_TRACE
+    from hil.results.rundir import OFFLINE_REFERENCE, OFFLINE_REPORT, OFFLINE_TRACE, write_json
     from hil.results.summary import format_run_summary
     from hil.transport.bus import BusSpec, run_bus_spec
+    from plant_emulator.build import build_plant
 
     scenario, variant = select_variant(args)
     spec = run_bus_spec(BusSpec.parse(args.bus) if args.bus else None)
@@ -83,16 +84,24 @@ def run(args: argparse.Namespace) -> int:
             viewer_url = args.viewer_url
         elif args.viewer:
             viewer_url = _spawn_viewer(args.viewer_port)
+    # the run's models, built once here and handed down to the offline run, the recording and
+    # the report (the bus processes build their own: the emulator its plant, the controller its
+    # design model and law)
+    plant = build_plant(variant.plant)
     if not args.no_offline:
-        offline, traces = simulate(dataclasses.replace(scenario, variants=(variant,)))
-        (out / "offline.json").write_text(json.dumps(offline, indent=2, allow_nan=False) + "\n")
-        traces[variant.name].save(out / OFFLINE_TRACE)
+        offline, runs = simulate(
+            dataclasses.replace(scenario, variants=(variant,)), plants={variant.name: plant}
+        )
+        write_json(out / OFFLINE_REPORT, offline)
+        run = runs[variant.name]
+        run.trace.save(out / OFFLINE_TRACE)
+        run.reference.save(out / OFFLINE_REFERENCE)
         if rid is not None:
             _record_offline(
                 out / "offline.rrd",
                 scenario.name,
                 variant,
-                traces[variant.name],
+                run,
                 mode=args.mode,
                 rid=rid,
                 viewer_url=viewer_url,
@@ -122,6 +131,7 @@ def run(args: argparse.Namespace) -> int:
         out,
         scenario,
         variant,
+        plant,
         mode=args.mode,
         bus=str(spec),
         failure=sup.failure,
@@ -142,21 +152,36 @@ def _record_offline(
     path: Path,
     scenario: str,
     variant: Any,
-    trace: Any,
+    run: Any,
     *,
     mode: str,
     rid: str,
     viewer_url: str | None,
 ) -> None:
     """The offline run's part of the run's recording, under ``/offline`` (not drawn)."""
-    from controllers.build import build_controller
     from hil.results.rerun_recording import close_recording, open_for_variant, record_trace
-    from plant_emulator.build import build_plant
+    from plant_emulator.build import initial_state
 
-    law = build_controller(variant.controller, build_plant(variant.plant))
-    rec = open_for_variant(variant, scenario, mode, path=path, recording=rid, viewer_url=viewer_url)
+    rec = open_for_variant(
+        variant,
+        scenario,
+        mode,
+        mechanism=run.plant.mechanism,
+        q0=initial_state(run.plant, variant.plant)[: run.plant.n],
+        path=path,
+        recording=rid,
+        viewer_url=viewer_url,
+    )
     try:
-        record_trace(rec, variant, trace, law=law, prefix="offline/", draw=False)
+        record_trace(
+            rec,
+            variant,
+            run.trace,
+            plant=run.plant,
+            law=run.reference,
+            prefix="offline/",
+            draw=False,
+        )
     finally:
         close_recording(rec)
 
@@ -164,9 +189,9 @@ def _record_offline(
 def _spawn_viewer(port: int) -> str:
     """Start a rerun viewer listening on 127.0.0.1:``port`` (unless one listens there already)
     and return its URL. The viewer is the user's window: it outlives the run."""
-    from hil.results.rerun_recording import _listening, start_rerun
+    from hil.results.rerun_recording import start_rerun, viewer_listening
 
     url = f"rerun+http://127.0.0.1:{port}/proxy"
-    if not _listening(url):
+    if not viewer_listening(url):
         start_rerun(port)
     return url

@@ -42,11 +42,18 @@ def run(args: argparse.Namespace) -> int:
 
     path = args.scenario or default_scenario_path()
     scenario = load_scenario(path)
-    report, traces = simulate(scenario)
+    report, runs = simulate(scenario)
     out = args.out or Path("runs") / f"{scenario.name}-offline-{time.strftime('%Y%m%d-%H%M%S')}"
     report["run_dir"] = str(out)
     write_run(
-        out, report, traces, scenario, recording=not args.no_recording, plots=not args.no_plots
+        out,
+        report,
+        {name: r.trace for name, r in runs.items()},
+        {name: r.reference for name, r in runs.items()},
+        scenario,
+        plants={name: r.plant for name, r in runs.items()},
+        recording=not args.no_recording,
+        plots=not args.no_plots,
     )
     if args.json:
         json.dump(report, sys.stdout, allow_nan=False)

@@ -32,7 +32,7 @@ else:  # pragma: no cover
 __all__ = [
     "ControlConfig",
     "ControllerConfig",
-    "DriveConfig",
+    "DriveModelConfig",
     "EstimatorConfig",
     "MetricsConfig",
     "PlantConfig",
@@ -217,8 +217,9 @@ def _check_finite(v: Any, where: str, source: str) -> None:
 
 # -- the configuration -----------------------------------------------------------------------
 @dataclass(frozen=True)
-class DriveConfig:
-    """One drive (see :mod:`plant_emulator.drive`): ``kind`` "servo" or "ideal" and its fields."""
+class DriveModelConfig:
+    """The physical model of one drive (see :mod:`plant_emulator.drive`): ``kind`` "servo" or
+    "ideal" and its fields. (Its CANopen start-up is :mod:`drives.client`'s business.)"""
 
     kind: str = "servo"
     gear_ratio: float = 1.0
@@ -238,7 +239,7 @@ class PlantConfig:
     mechanism_params: Mapping[str, Any]
     initial_position: tuple[float, ...] | None
     initial_velocity: tuple[float, ...] | None
-    drives: tuple[DriveConfig, ...]
+    drives: tuple[DriveModelConfig, ...]
     passive_encoder_cpr: int
     max_step: float
 
@@ -321,10 +322,10 @@ _DRIVE_KEYS = (
 _MOTOR_KEYS = ("K_pi", "K_E", "K_T", "K_i", "J", "R_s", "L", "B")
 
 
-def _drive(t: _Table) -> DriveConfig:
+def _drive(t: _Table) -> DriveModelConfig:
     kind = t.string("kind", "servo", choices=("servo", "ideal"))
-    d = DriveConfig()
-    out = DriveConfig(
+    d = DriveModelConfig()
+    out = DriveModelConfig(
         kind=kind,
         gear_ratio=t.number("gear_ratio", d.gear_ratio, lo=0, lo_open=True),
         current_limit=t.number("current_limit", d.current_limit, lo=0, lo_open=True),

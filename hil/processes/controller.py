@@ -4,9 +4,20 @@ Start-up (the same against a physical CiA 402 drive; nothing of the emulator is 
 node, NMT reset communication and boot-up, device type and identity (0x1000, 0x1018), PDO mappings
 written over SDO by the standard procedure, heartbeat producer and consumer, SYNC period, mode of
 operation (CST), the drives' scaling read back (0x6075, 0x6076, 0x6072, 0x608F, 0x6091; CiA 406
-0x6001, 0x6002), NMT start, and each drive walked to OPERATION ENABLED. Then the cyclic loop:
+0x6001, 0x6002), NMT start, and each drive walked to OPERATION ENABLED. What each node is
+configured with (node ids, PDO mappings, heartbeat periods, SYNC window) is the run's bus plan
+(:mod:`hil.processes.bus_plan`), which the emulator and ``hil check`` share. Then the cyclic loop,
+one cycle as four named steps (after ros2_control's read / update / write)::
 
-    SYNC -> the cycle's TPDOs -> estimator -> control law -> RPDOs
+    _read     SYNC (and the master's heartbeat when due) -> the cycle's TPDOs into the sample
+              (position counts, torques, statuswords); stale frames told apart, EMCYs logged
+    _update   the state checks (a TPDO missing in lockstep, a drive in FAULT), then
+              ControlCycle.step: estimator -> control law
+    _write    the RPDOs: the torque commands quantised to per mille, clamped to 0x6072
+    _record   the cycle's records
+
+The steps share one :class:`_LoopState`, built once before the loop: the per-cycle constants and
+the sample arrays the TPDOs are decoded into, in place.
 
 ``realtime``: SYNC on absolute deadlines of the monotonic clock; TPDOs are awaited until a deadline
 inside the period (``tpdo_deadline`` of it), a missing one is counted and the estimator predicts
@@ -40,30 +51,33 @@ import numpy as np
 
 from controllers.base import Controller, PlantInfo
 from controllers.build import build_controller, build_estimator
-from controllers.cycle import ControlCycle
-from drives.cia402 import COMMAND_CONTROLWORD, Cia402State, Command, OperationMode
-from drives.client import (
-    DriveClient,
-    DriveConfig,
-    EncoderClient,
-    EncoderConfig,
-    Feedback,
-    PdoConfig,
-    Setpoint,
+from controllers.cycle import ControlCycle, CycleOutput
+from drives.cia402 import (
+    COMMAND_CONTROLWORD,
+    Cia402State,
+    Command,
+    is_fault,
+    quick_stop_done,
 )
+from drives.client import DriveClient, EncoderClient, Feedback, Setpoint
+from drives.cob_ids import node_of_emcy
+from drives.nmt import ALL_NODES, NmtCommand, NmtState, heartbeat_message, nmt_message, sync_message
 from hil.core.config import Variant
 from hil.core.errors import BusTimeoutError, HilError, ProtocolError
+from hil.processes.bus_plan import BusPlan, NodeIds
 from hil.processes.clock import (
     FixedRateClock,
     RealtimeSettings,
     realtime_settings,
     restore_settings,
 )
+from hil.results.references import LawReference
+from hil.results.rundir import reference_path
 from hil.transport.bus import LOCKSTEP_POLL_US, recv_polling
 from plant_emulator.build import build_plant
 from plant_emulator.mechanisms.base import FloatArray
 
-__all__ = ["ControllerProcess", "DriveScaling", "NodeIds"]
+__all__ = ["ControllerProcess", "DriveScaling"]
 
 #: python-can buses whose receive timestamps are the host's wall clock (``time.time()``): on them
 #: a frame sent before a SYNC is told by its stamp
@@ -73,20 +87,15 @@ log = logging.getLogger("hil.control")
 
 Mode = Literal["realtime", "lockstep"]
 _U8, _U16, _U32 = 0x0005, 0x0006, 0x0007
-SYNC = can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)
-HEARTBEAT_MS = 100
-SYNC_WINDOW_PERIODS = 4
-#: the nodes' heartbeat periods (ms), staggered so that heartbeats rarely share a SYNC cycle: with
-#: every node on 100 ms their heartbeats would all land in the same cycle and, on the gymnast at
-#: 1 kHz, push that cycle past 100 % of a 1 Mbit/s wire.
-NODE_HEARTBEAT_MS = (97, 101, 103, 107, 109, 113, 127, 131)
-
-
-@dataclass(frozen=True)
-class NodeIds:
-    drives: tuple[int, ...]
-    encoders: tuple[int, ...]
-    master: int = 100
+#: the SYNC frame the master produces (one object, sent every cycle)
+SYNC = sync_message()
+#: CiA 402 states in which a drive's stop is over (with QUICK STOP ACTIVE at rest, see
+#: :func:`drives.cia402.quick_stop_done`)
+_STOPPED = (
+    Cia402State.SWITCH_ON_DISABLED,
+    Cia402State.FAULT,
+    Cia402State.NOT_READY_TO_SWITCH_ON,
+)
 
 
 @dataclass(frozen=True)
@@ -125,6 +134,70 @@ class _Records:
     missing: list[int] = field(default_factory=list)
 
 
+@dataclass(eq=False, slots=True)
+class _LoopState:
+    """What the steps of the cyclic loop share, built once before it.
+
+    The constants of the loop, the sample the cycle's TPDOs are decoded into (in place), and the
+    stamps of the cycle now (monotonic s).
+    """
+
+    cycle: ControlCycle
+    clock: FixedRateClock
+    realtime: bool
+    #: the bus stamps frames with the host's wall clock: a frame sent before a SYNC is told by it
+    wall_stamps: bool
+    #: how long the TPDOs are awaited after the SYNC (s)
+    window: float
+    #: the master's heartbeat goes with SYNC k where ``k % hb_every == hb_phase``
+    hb_every: int
+    hb_phase: int
+    #: TPDOs per cycle
+    expected: int
+    #: joint index of each drive, of each encoder
+    act: list[int]
+    pas: list[int]
+    #: each encoder's position range (0x6002, measuring units)
+    spans: list[int]
+    #: joint N·m per per mille of each drive, its 0x6072 (per mille)
+    nm_pm: FloatArray
+    limits: list[int]
+    enable_cw: int
+    # the sample
+    counts: FloatArray
+    tpm: FloatArray
+    states: list[int]
+    enc_raw: list[int | None]
+    enc_turns: list[int]
+    #: the RPDOs' target torques (per mille)
+    permille: list[int]
+    #: the COB-IDs of the TPDOs received this cycle
+    seen: set[int]
+    # the cycle now
+    ideal: float = 0.0
+    t_sync: float = 0.0
+    t_last: float = 0.0
+    got: int = 0
+    prev_sync: float | None = None
+
+
+def _unwrap(raw: int, previous: int | None, turns: int, span: int) -> int:
+    """The wrap offset of an encoder reading (measuring units, a multiple of ``span``).
+
+    ``raw`` is the reading (0..span-1), ``previous`` the one before (None: the first), ``turns``
+    the offset so far. A jump of more than half the range is a wrap; the first reading in the
+    upper half of the range is taken for a small negative position.
+    """
+    if previous is None:
+        return -span if raw > span // 2 else 0
+    d = raw - previous
+    if d > span // 2:
+        return turns - span
+    if d < -span // 2:
+        return turns + span
+    return turns
+
+
 class ControllerProcess:
     """The controller side of a bus run.
 
@@ -136,7 +209,8 @@ class ControllerProcess:
     bus : can.BusABC
     mode : {"realtime", "lockstep"}
     nodes : NodeIds
-        The node ids of the drives (actuated joints, in order) and the encoders (passive joints).
+        The node ids of the drives (actuated joints, in order) and the encoders (passive joints);
+        with the period, the run's :class:`~hil.processes.bus_plan.BusPlan`.
     """
 
     def __init__(
@@ -175,50 +249,21 @@ class ControllerProcess:
             )
         self.network = canopen.Network(bus)
         self.network.NOTIFIER_CYCLE = 0.02
-        # 0x1006, the communication cycle the drives watch SYNC against: a drive declares SYNC lost
-        # after 1.5 x 0x1006 without one (CANopenNode's margin). Declaring 4 periods gives 6
-        # periods of tolerance: a noisy host's SYNC lateness (p99 ~0.3 ms, worst ~1 ms here)
-        # would otherwise trip 1.5 periods at 1 kHz. Lockstep runs are immune either way.
-        period_us = round(SYNC_WINDOW_PERIODS * self.period * 1e6)
-        common: dict[str, Any] = {
-            "master_node_id": nodes.master,
-            "consumer_heartbeat_ms": 3 * HEARTBEAT_MS,
-            "sync_period_us": period_us,
-            "boot_timeout_s": 5.0,
-            "state_timeout_s": 5.0,
-        }
+        #: what every node is configured with (PDO mappings, heartbeats, SYNC window)
+        self.plan = BusPlan(nodes, self.period)
         self.drives = [
-            DriveClient(
-                self.network,
-                DriveConfig(
-                    nid,
-                    mode=OperationMode.CYCLIC_SYNCHRONOUS_TORQUE,
-                    rpdos=(PdoConfig(("controlword", "target_torque")),),
-                    tpdos=(PdoConfig(("statusword", "position_actual", "torque_actual")),),
-                    producer_heartbeat_ms=NODE_HEARTBEAT_MS[k % len(NODE_HEARTBEAT_MS)],
-                    **common,
-                ),
-            )
-            for k, nid in enumerate(nodes.drives)
+            DriveClient(self.network, self.plan.drive_startup(k)) for k in range(len(nodes.drives))
         ]
         self.encoders = [
-            EncoderClient(
-                self.network,
-                EncoderConfig(
-                    nid,
-                    tpdos=(PdoConfig(("position_value",)),),
-                    producer_heartbeat_ms=NODE_HEARTBEAT_MS[
-                        (len(nodes.drives) + e) % len(NODE_HEARTBEAT_MS)
-                    ],
-                    **common,
-                ),
-            )
-            for e, nid in enumerate(nodes.encoders)
+            EncoderClient(self.network, self.plan.encoder_startup(e))
+            for e in range(len(nodes.encoders))
         ]
+        # TPDO COB-ID -> drive / encoder index: the TPDOs the clients configured (the loop and the
+        # safe stop route by these alone)
+        self._drive_of = {cob: k for k, c in enumerate(self.drives) for cob in c.tpdo_cob_ids}
+        self._encoder_of = {cob: e for e, c in enumerate(self.encoders) for cob in c.tpdo_cob_ids}
         self.records = _Records()
-        self._heartbeat = can.Message(
-            arbitration_id=0x700 + nodes.master, data=b"\x05", is_extended_id=False
-        )
+        self._heartbeat = heartbeat_message(nodes.master, NmtState.OPERATIONAL)
         self.baseline_lateness_us: list[float] = []
         self.loop_wall_s = 0.0
         self.settings = RealtimeSettings()
@@ -298,6 +343,29 @@ class ControllerProcess:
                     restore_settings(self.settings)
 
     def _loop(self, controller: Controller, stop: threading.Event) -> None:
+        """The cyclic loop: :meth:`_read`, :meth:`_update`, :meth:`_write`, :meth:`_record`."""
+        s = self._prepare(controller, stop)
+        # the progress file about 4 times a second of the loop's clock
+        progress_every = max(1, round(0.25 / self.period))
+        t_loop0 = time.monotonic()
+        for k in range(self.cycles):
+            if stop.is_set():
+                break
+            self._read(s, k, stop)
+            if stop.is_set():
+                break
+            out = self._update(s, k)
+            t_rpdo = self._write(s, out)
+            self._record(s, k, out, t_rpdo)
+            self.cycles_done = k + 1
+            if self.progress is not None and k % progress_every == 0:
+                self._write_progress()
+            self.loop_wall_s = time.monotonic() - t_loop0
+        self._write_progress()
+
+    def _prepare(self, controller: Controller, stop: threading.Event) -> _LoopState:
+        """Everything the loop needs, once: the control cycle, the sample, the first RPDOs, the
+        bus to the loop alone, realtime settings and the machine's baseline; the clock started."""
         mech = self.design.mechanism
         n = mech.n
         act, pas = list(mech.actuated), list(mech.passive)
@@ -316,16 +384,6 @@ class ControllerProcess:
             self.period,
             actuation_delay=self.period if self.compensate_delay else 0.0,
         )
-        drive_cob = {0x180 + nid: k for k, nid in enumerate(self.ids.drives)}
-        enc_cob = {0x180 + nid: e for e, nid in enumerate(self.ids.encoders)}
-        expected = len(drive_cob) + len(enc_cob)
-        counts = np.zeros(n)
-        tpm = np.zeros(len(act))
-        states = [0] * len(act)
-        enc_raw: list[int | None] = [None] * len(pas)
-        enc_turns = [0] * len(pas)
-        limits = [s.max_torque_permille for s in self.scaling]
-        enable_cw = COMMAND_CONTROLWORD[Command.ENABLE_OPERATION]
         # the first RPDO: what enable() left the drives holding
         for c, sp in zip(self.drives, self.first, strict=True):
             self.bus.send(c.encode_rpdo(sp))
@@ -337,127 +395,173 @@ class ControllerProcess:
             self.settings = realtime_settings()
             self.baseline_lateness_us = self._baseline(self.cycles, stop)
         clock = FixedRateClock(self.period)
-        # a TPDO's wait: a deadline inside the period (realtime), or the watchdog (lockstep)
-        window = self.tpdo_deadline * self.period if realtime else self.watchdog_s
-        # the progress file about 4 times a second of the loop's clock
-        progress_every = max(1, round(0.25 / self.period))
-        hb_every = max(1, round(HEARTBEAT_MS * 1e-3 / self.period))
-        rec = self.records
-        prev_sync = None
-        wall_stamps = type(self.bus).__name__ in WALL_CLOCK_BUSES
-        ideal = clock.start()
-        t_loop0 = time.monotonic()
-        for k in range(self.cycles):
-            if stop.is_set():
-                break
-            # a TPDO of an earlier cycle that came after its deadline must not pass for this one:
-            # what is queued is drained before the wait for the deadline (the own frames' echoes
-            # among it would otherwise count in the SYNC's lateness: 20 µs at the median). What
-            # comes during the wait is told by its receive stamp where the bus stamps with the
-            # host's wall clock (below); on other buses (a PCAN or Kvaser adapter stamps with its
-            # own clock) it is drained after the wait, at the cost of a read in the SYNC's time.
-            # In lockstep nothing is late (every TPDO is awaited): what is queued, the echoes of
-            # the own frames mostly, is read while the TPDOs are awaited, not before the SYNC.
-            while realtime and (late := self.bus.recv(timeout=0.0)) is not None:
-                self._watch(late)
-            if k > 0 and realtime:
-                ideal = clock.wait_next()
+        hb_every = self.plan.heartbeat_every
+        s = _LoopState(
+            cycle=cycle,
+            clock=clock,
+            realtime=realtime,
+            wall_stamps=type(self.bus).__name__ in WALL_CLOCK_BUSES,
+            # a TPDO's wait: a deadline inside the period (realtime), or the watchdog (lockstep)
+            window=self.tpdo_deadline * self.period if realtime else self.watchdog_s,
+            hb_every=hb_every,
+            hb_phase=hb_every // 2,  # half a period off the nodes' boot-time phase
+            expected=len(self._drive_of) + len(self._encoder_of),
+            act=act,
+            pas=pas,
+            spans=[span for _, span in self.encoder_units],
+            nm_pm=nm_pm,
+            limits=[s.max_torque_permille for s in self.scaling],
+            enable_cw=COMMAND_CONTROLWORD[Command.ENABLE_OPERATION],
+            counts=np.zeros(n),
+            tpm=np.zeros(len(act)),
+            states=[0] * len(act),
+            enc_raw=[None] * len(pas),
+            enc_turns=[0] * len(pas),
+            permille=[0] * len(act),
+            seen=set(),
+        )
+        s.ideal = clock.start()
+        return s
+
+    def _read(self, s: _LoopState, k: int, stop: threading.Event) -> None:
+        """Cycle ``k``'s SYNC out, then its TPDOs into the sample (``s.counts``, ``s.tpm``,
+        ``s.states``); sets ``s.t_sync``, ``s.t_last`` (the last TPDO in) and ``s.got``."""
+        bus, watch = self.bus, self._watch
+        realtime, wall_stamps = s.realtime, s.wall_stamps
+        # a TPDO of an earlier cycle that came after its deadline must not pass for this one:
+        # what is queued is drained before the wait for the deadline (the own frames' echoes
+        # among it would otherwise count in the SYNC's lateness: 20 µs at the median). What
+        # comes during the wait is told by its receive stamp where the bus stamps with the
+        # host's wall clock (below); on other buses (a PCAN or Kvaser adapter stamps with its
+        # own clock) it is drained after the wait, at the cost of a read in the SYNC's time.
+        # In lockstep nothing is late (every TPDO is awaited): what is queued, the echoes of
+        # the own frames mostly, is read while the TPDOs are awaited, not before the SYNC.
+        if realtime:
+            while (late := bus.recv(timeout=0.0)) is not None:
+                watch(late)
+            if k > 0:
+                s.ideal = s.clock.wait_next()
                 if not wall_stamps:
-                    while (late := self.bus.recv(timeout=0.0)) is not None:
-                        self._watch(late)
-            t_sync_wall = time.time()
-            t_sync = time.monotonic()
-            self.bus.send(SYNC)
-            if k % hb_every == hb_every // 2:  # half a period off the nodes' boot-time phase
-                self.bus.send(self._heartbeat)
-            got = 0
-            seen: set[int] = set()
-            t_last = t_sync
-            limit = t_sync + window
-            while got < expected:
-                remaining = limit - time.monotonic()
-                if remaining <= 0 or stop.is_set():
-                    break
-                msg = recv_polling(self.bus, min(remaining, 0.05), self.poll_s)
-                if msg is None:
-                    continue
-                cob = msg.arbitration_id
-                if msg.is_extended_id or cob in seen:
-                    continue
-                if wall_stamps and msg.timestamp < t_sync_wall:  # sent before this SYNC
-                    self._watch(msg)  # an EMCY among them is still logged
-                    continue
-                if cob in drive_cob:
-                    i = drive_cob[cob]
-                    fb: Feedback = self.drives[i].decode_tpdo(msg)
-                    j = act[i]
-                    counts[j] = fb.position_actual if fb.position_actual is not None else counts[j]
-                    tpm[i] = fb.torque_actual if fb.torque_actual is not None else tpm[i]
-                    states[i] = fb.statusword or 0
-                elif cob in enc_cob:
-                    e = enc_cob[cob]
-                    fe = self.encoders[e].decode_tpdo(msg)
-                    raw = int(fe.position_value or 0)
-                    _, span = self.encoder_units[e]
-                    prev = enc_raw[e]
-                    if prev is None:
-                        enc_turns[e] = -span if raw > span // 2 else 0
-                    else:
-                        d = raw - prev
-                        if d > span // 2:
-                            enc_turns[e] -= span
-                        elif d < -span // 2:
-                            enc_turns[e] += span
-                    enc_raw[e] = raw
-                    counts[pas[e]] = raw + enc_turns[e]
-                else:
-                    self._watch(msg)  # heartbeats and the rest pass; an EMCY is logged
-                    continue
-                seen.add(cob)
-                got += 1
-                t_last = time.monotonic()
-            if stop.is_set():
+                    while (late := bus.recv(timeout=0.0)) is not None:
+                        watch(late)
+        t_sync_wall = time.time()
+        t_sync = time.monotonic()
+        self._send_sync(k % s.hb_every == s.hb_phase)
+        drive_of, encoder_of = self._drive_of, self._encoder_of
+        drives, encoders = self.drives, self.encoders
+        counts, tpm, states = s.counts, s.tpm, s.states
+        act, pas, spans = s.act, s.pas, s.spans
+        enc_raw, enc_turns = s.enc_raw, s.enc_turns
+        expected, poll_s = s.expected, self.poll_s
+        seen = s.seen
+        seen.clear()
+        got = 0
+        t_last = t_sync
+        limit = t_sync + s.window
+        while got < expected:
+            remaining = limit - time.monotonic()
+            if remaining <= 0 or stop.is_set():
                 break
-            if got < expected and not realtime:
-                missing = sorted((set(drive_cob) | set(enc_cob)) - seen)
-                raise BusTimeoutError(
-                    f"cycle {k}: no TPDO from COB-ID(s) {', '.join(hex(c) for c in missing)} "
-                    f"within the {self.watchdog_s} s lockstep watchdog"
+            msg = recv_polling(bus, min(remaining, 0.05), poll_s)
+            if msg is None:
+                continue
+            cob = msg.arbitration_id
+            if msg.is_extended_id or cob in seen:
+                continue
+            if wall_stamps and msg.timestamp < t_sync_wall:  # sent before this SYNC
+                watch(msg)  # an EMCY among them is still logged
+                continue
+            i = drive_of.get(cob)
+            if i is not None:
+                fb: Feedback = drives[i].decode_tpdo(msg)
+                j = act[i]
+                counts[j] = fb.position_actual if fb.position_actual is not None else counts[j]
+                tpm[i] = fb.torque_actual if fb.torque_actual is not None else tpm[i]
+                states[i] = fb.statusword or 0
+            else:
+                e = encoder_of.get(cob)
+                if e is None:
+                    watch(msg)  # heartbeats and the rest pass; an EMCY is logged
+                    continue
+                raw = int(encoders[e].decode_tpdo(msg).position_value or 0)
+                turns = enc_turns[e] = _unwrap(raw, enc_raw[e], enc_turns[e], spans[e])
+                enc_raw[e] = raw
+                counts[pas[e]] = raw + turns
+            seen.add(cob)
+            got += 1
+            t_last = time.monotonic()
+        s.t_sync, s.t_last, s.got = t_sync, t_last, got
+
+    def _update(self, s: _LoopState, k: int) -> CycleOutput:
+        """The state checks, then one step of the control cycle on the sample.
+
+        Raises
+        ------
+        BusTimeoutError
+            Lockstep: a TPDO did not come within the watchdog.
+        ProtocolError
+            A drive reports FAULT.
+        """
+        if s.got < s.expected and not s.realtime:
+            missing = sorted((self._drive_of.keys() | self._encoder_of.keys()) - s.seen)
+            raise BusTimeoutError(
+                f"cycle {k}: no TPDO from COB-ID(s) {', '.join(hex(c) for c in missing)} "
+                f"within the {self.watchdog_s} s lockstep watchdog"
+            )
+        for i, sw in enumerate(s.states):
+            if is_fault(sw):
+                raise ProtocolError(
+                    f"cycle {k}: drive node {self.ids.drives[i]} reports FAULT "
+                    f"(statusword 0x{sw:04X})"
                 )
-            for i, sw in enumerate(states):
-                if (sw & 0x4F) == 0x08:
-                    raise ProtocolError(
-                        f"cycle {k}: drive node {self.ids.drives[i]} reports FAULT "
-                        f"(statusword 0x{sw:04X})"
-                    )
-            dt = t_sync - prev_sync if realtime and prev_sync is not None else self.period
-            prev_sync = t_sync
-            out = cycle.step(k * self.period, counts if got == expected else None, tpm, dt)
-            for i, c in enumerate(self.drives):
-                pm = round(out.torque[i] / nm_pm[i])
-                pm = max(-limits[i], min(limits[i], pm))
-                self.bus.send(c.encode_rpdo(Setpoint(controlword=enable_cw, target_torque=pm)))
-            t_rpdo = time.monotonic()
-            rec.t.append(k * self.period)
-            # the cycle's estimates are arrays of their own each cycle: kept as they are; the
-            # command is copied (a user's law may hand back an array it keeps)
-            rec.position.append(out.position)
-            rec.velocity.append(out.velocity)
-            rec.velocity_fd.append(out.velocity_fd)
-            rec.torque_cmd.append(np.array(out.torque, dtype=float))
-            rec.torque_meas.append(out.measured_torque)
-            rec.states.append(list(states))
-            rec.sync_lateness_us.append((t_sync - ideal) * 1e6 if realtime else 0.0)
-            rec.tpdo_latency_us.append((t_last - t_sync) * 1e6)
-            rec.compute_us.append(out.compute_s * 1e6)
-            rec.rpdo_latency_us.append((t_rpdo - t_sync) * 1e6)
-            rec.deadline_miss.append(realtime and t_rpdo > ideal + self.period)
-            rec.missing.append(expected - got)
-            self.cycles_done = k + 1
-            if self.progress is not None and k % progress_every == 0:
-                self._write_progress()
-            self.loop_wall_s = time.monotonic() - t_loop0
-        self._write_progress()
+        t_sync, prev_sync = s.t_sync, s.prev_sync
+        dt = t_sync - prev_sync if s.realtime and prev_sync is not None else self.period
+        s.prev_sync = t_sync
+        counts = s.counts if s.got == s.expected else None
+        return s.cycle.step(k * self.period, counts, s.tpm, dt)
+
+    def _write(self, s: _LoopState, out: CycleOutput) -> float:
+        """The cycle's RPDOs: each torque command (N·m) quantised to per mille of the drive's
+        rated torque and clamped to its 0x6072; returns when the last was sent (monotonic s)."""
+        torque, nm_pm, limits, permille = out.torque, s.nm_pm, s.limits, s.permille
+        for i in range(len(permille)):
+            pm = round(torque[i] / nm_pm[i])
+            permille[i] = max(-limits[i], min(limits[i], pm))
+        self._send_rpdos(s.enable_cw, permille)
+        return time.monotonic()
+
+    def _record(self, s: _LoopState, k: int, out: CycleOutput, t_rpdo: float) -> None:
+        """Append cycle ``k`` to the records."""
+        rec = self.records
+        t_sync, ideal, realtime = s.t_sync, s.ideal, s.realtime
+        rec.t.append(k * self.period)
+        # the cycle's estimates are arrays of their own each cycle: kept as they are; the
+        # command is copied (a user's law may hand back an array it keeps)
+        rec.position.append(out.position)
+        rec.velocity.append(out.velocity)
+        rec.velocity_fd.append(out.velocity_fd)
+        rec.torque_cmd.append(np.array(out.torque, dtype=float))
+        rec.torque_meas.append(out.measured_torque)
+        rec.states.append(list(s.states))
+        rec.sync_lateness_us.append((t_sync - ideal) * 1e6 if realtime else 0.0)
+        rec.tpdo_latency_us.append((s.t_last - t_sync) * 1e6)
+        rec.compute_us.append(out.compute_s * 1e6)
+        rec.rpdo_latency_us.append((t_rpdo - t_sync) * 1e6)
+        rec.deadline_miss.append(realtime and t_rpdo > ideal + self.period)
+        rec.missing.append(s.expected - s.got)
+
+    # -- the pieces the loop and the safe stop share ------------------------------------------
+    def _send_sync(self, heartbeat: bool) -> None:
+        """SYNC, then the master's heartbeat where ``heartbeat``."""
+        self.bus.send(SYNC)
+        if heartbeat:
+            self.bus.send(self._heartbeat)
+
+    def _send_rpdos(self, controlword: int, permille: list[int]) -> None:
+        """Every drive's RPDOs: ``controlword`` and its target torque (per mille of 0x6076)."""
+        send = self.bus.send
+        for c, pm in zip(self.drives, permille, strict=True):
+            send(c.encode_rpdo(Setpoint(controlword=controlword, target_torque=pm)))
 
     def _write_progress(self) -> None:
         """``cycles_done cycles_planned`` into the progress file (for the supervisor's bar)."""
@@ -479,10 +583,11 @@ class ControllerProcess:
         return late
 
     def _watch(self, msg: can.Message) -> None:
-        if 0x80 < msg.arbitration_id < 0x100 and len(msg.data) >= 3:
+        """Log an EMCY with an error code (code 0 is "error reset or no error")."""
+        if len(msg.data) >= 3 and (nid := node_of_emcy(msg.arbitration_id)) is not None:
             code = int.from_bytes(bytes(msg.data[:2]), "little")
             if code:
-                log.warning("EMCY from node %d: code 0x%04X", msg.arbitration_id - 0x80, code)
+                log.warning("EMCY from node %d: code 0x%04X", nid, code)
 
     # -- shutdown ---------------------------------------------------------------------------
     def _safe_stop(self, timeout_s: float = 2.0) -> None:
@@ -501,9 +606,7 @@ class ControllerProcess:
             log.warning("safe stop: %s", err)
         finally:
             try:
-                self.bus.send(
-                    can.Message(arbitration_id=0x000, data=b"\x02\x00", is_extended_id=False)
-                )
+                self.bus.send(nmt_message(NmtCommand.STOP, ALL_NODES))
             except (can.CanError, OSError) as err:
                 log.warning("NMT stop: %s", err)
             if self.network.notifier is not None:
@@ -511,37 +614,33 @@ class ControllerProcess:
                 self.network.notifier = None
 
     def _cyclic_command(self, controlword: int, timeout_s: float, *, until_stopped: bool) -> None:
-        drive_cob = {0x180 + nid: k for k, nid in enumerate(self.ids.drives)}
-        enc_cob = {0x180 + nid for nid in self.ids.encoders}
+        """``controlword`` to every drive, a SYNC cycle at a time, until ``timeout_s`` has passed
+        or (``until_stopped``) every drive reports its stop done."""
+        drive_of, encoder_of = self._drive_of, self._encoder_of
         done = [False] * len(self.drives)
+        zero = [0] * len(self.drives)
         cycles = max(1, math.ceil(timeout_s / self.period))
         silent = 0
-        hb_every = max(1, round(HEARTBEAT_MS * 1e-3 / self.period))
+        hb_every = self.plan.heartbeat_every
         for k in range(cycles):
-            # a cycle as in the loop: SYNC, the TPDOs, then the RPDOs (one set per SYNC cycle)
-            self.bus.send(SYNC)
-            if k % hb_every == 0:  # the drives still watch the master's heartbeat
-                self.bus.send(self._heartbeat)
+            # a cycle as in the loop: SYNC, the TPDOs, then the RPDOs (one set per SYNC cycle);
+            # the drives still watch the master's heartbeat
+            self._send_sync(k % hb_every == 0)
             wait = self.period if self.mode == "realtime" else (0.2 if silent == 0 else 0.05)
             t_end = time.monotonic() + wait
             seen = 0
             others = 0  # the encoders' TPDOs: waited for too, so the next SYNC never races them
-            while (seen < len(self.drives) or others < len(enc_cob)) and time.monotonic() < t_end:
+            while (seen < len(drive_of) or others < len(encoder_of)) and time.monotonic() < t_end:
                 msg = self.bus.recv(timeout=max(0.0, t_end - time.monotonic()))
-                if msg is not None and msg.arbitration_id in enc_cob:
+                if msg is not None and msg.arbitration_id in encoder_of:
                     others += 1
-                if msg is None or msg.arbitration_id not in drive_cob:
+                if msg is None or msg.arbitration_id not in drive_of:
                     continue
                 seen += 1
-                fb = self.drives[drive_cob[msg.arbitration_id]].decode_tpdo(msg)
-                st = fb.state
-                done[drive_cob[msg.arbitration_id]] = st in (
-                    Cia402State.SWITCH_ON_DISABLED,
-                    Cia402State.FAULT,
-                    Cia402State.NOT_READY_TO_SWITCH_ON,
-                ) or (st is Cia402State.QUICK_STOP_ACTIVE and bool((fb.statusword or 0) & 0x0400))
-            for c in self.drives:
-                self.bus.send(c.encode_rpdo(Setpoint(controlword=controlword)))
+                i = drive_of[msg.arbitration_id]
+                fb = self.drives[i].decode_tpdo(msg)
+                done[i] = fb.state in _STOPPED or quick_stop_done(fb.statusword or 0)
+            self._send_rpdos(controlword, zero)
             if self.mode == "realtime":
                 time.sleep(max(0.0, t_end - time.monotonic()))
             silent = silent + 1 if seen == 0 else 0
@@ -578,6 +677,8 @@ class ControllerProcess:
             baseline_lateness_us=np.array(self.baseline_lateness_us),
             missing=np.array(r.missing, dtype=int),
         )
+        if self.controller is not None:  # what the law followed, at the cycles it ran
+            LawReference.of(self.controller, np.array(r.t)).save(reference_path(path))
         summary = {
             "mode": self.mode,
             "cycles": self.cycles_done,

@@ -10,31 +10,53 @@ they are for bus runs; the true states are kept beside them for scoring the esti
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from controllers.base import Controller
 from controllers.build import build_controller, build_estimator
 from controllers.cycle import ControlCycle
 from hil.core.config import Scenario, Variant
 from hil.results.figures import figures, scalings
+from hil.results.references import LawReference
 from hil.results.rundir import SCHEMA_VERSION, Trace
 from plant_emulator.build import build_plant, initial_state
+from plant_emulator.plant import CoupledPlant
 from plant_emulator.sensors import encoder_counts, torque_permille
 
-__all__ = ["run_variant", "simulate"]
+__all__ = ["OfflineRun", "run_variant", "simulate"]
+
+
+@dataclass(frozen=True)
+class OfflineRun:
+    """One variant run offline: the plant and the law built for it, its trace, and what the law
+    followed (sampled at the trace's times), for the figures, recordings and plots."""
+
+    variant: Variant
+    plant: CoupledPlant
+    law: Controller
+    trace: Trace
+    reference: LawReference
 
 
 def run_variant(
-    v: Variant, *, pdo_delay: bool = False, compensate: bool = True
-) -> tuple[Trace, Any]:
-    """Run one variant offline; returns its trace and its controller.
+    v: Variant,
+    *,
+    plant: CoupledPlant | None = None,
+    pdo_delay: bool = False,
+    compensate: bool = True,
+) -> OfflineRun:
+    """Run one variant offline, on ``plant`` (its plant model, built from the variant if not
+    given).
 
     With ``pdo_delay`` each command acts one period late, as over the bus (synchronous PDOs), and
     the controller predicts over that delay when ``compensate`` (as the controller process does):
     a quick way to see the cost of the bus's timing without the bus.
     """
-    plant = build_plant(v.plant)
+    plant = build_plant(v.plant) if plant is None else plant
     x = initial_state(plant, v.plant)
     controller = build_controller(v.controller, plant)
     period = v.control.period_s
@@ -71,23 +93,27 @@ def run_variant(
         # with pdo_delay the previous cycle's command acts in this period, as over the bus
         x = plant.step(x, u if pdo_delay else out.torque, period)
         u = out.torque
-    return tr, controller
+    return OfflineRun(v, plant, controller, tr, LawReference.of(controller, tr.t))
 
 
-def simulate(scenario: Scenario) -> tuple[dict[str, Any], dict[str, Trace]]:
-    """Run every variant of ``scenario`` offline; returns the report object and the traces."""
+def simulate(
+    scenario: Scenario, *, plants: Mapping[str, CoupledPlant] | None = None
+) -> tuple[dict[str, Any], dict[str, OfflineRun]]:
+    """Run every variant of ``scenario`` offline (on ``plants[variant]`` where given, else on a
+    plant built for it); returns the report object and the runs."""
     metrics: list[dict[str, Any]] = []
     estimator: list[dict[str, Any]] = []
-    traces: dict[str, Trace] = {}
+    runs: dict[str, OfflineRun] = {}
     variants = []
     for v in scenario.variants:
         t0 = time.perf_counter()
-        tr, controller = run_variant(v)
+        run = run_variant(v, plant=(plants or {}).get(v.name))
         wall = time.perf_counter() - t0
-        m, e = figures(v, tr, controller)
+        tr, controller = run.trace, run.law
+        m, e = figures(v, tr, run.plant, run.reference)
         metrics += m
         estimator += e
-        traces[v.name] = tr
+        runs[v.name] = run
         variants.append(
             {
                 "name": v.name,
@@ -97,7 +123,7 @@ def simulate(scenario: Scenario) -> tuple[dict[str, Any], dict[str, Trace]]:
                 "wall_s": wall,
                 "realtime_factor": (len(tr.t) * v.control.period_s) / wall if wall > 0 else None,
                 "saturated_cycles": controller.saturated_cycles,
-                "drives": [type(d).__name__ for d in build_plant(v.plant).drives],
+                "drives": [type(d).__name__ for d in run.plant.drives],
             }
         )
     report = {
@@ -109,4 +135,4 @@ def simulate(scenario: Scenario) -> tuple[dict[str, Any], dict[str, Trace]]:
         "estimator": estimator,
         "variants": variants,
     }
-    return report, traces
+    return report, runs

@@ -2,9 +2,11 @@
 
 Metrics records by ``[metrics] kind``: ``"step"`` (one per controlled joint), ``"balance"``, and
 ``"tracking"`` (:func:`tip_tracking`: the tool tip of a mechanism such as the excavator against the
-tip path its controller follows). Figures are computed from what the controller measured
-(quantised positions, estimated velocities), for offline and bus runs alike, so the two compare
-like for like; the true states beside them score the estimator.
+tip path its controller follows). They are measured against what the law followed, as the run
+recorded it (:class:`~hil.results.references.LawReference`), on the plant model the run hands
+down: nothing is rebuilt from the configuration. Figures are computed from what the controller
+measured (quantised positions, estimated velocities), for offline and bus runs alike, so the two
+compare like for like; the true states beside them score the estimator.
 """
 
 from __future__ import annotations
@@ -14,12 +16,11 @@ from typing import Any
 import numpy as np
 
 from controllers.base import wrap_angle
-from controllers.reference import StepReference
 from hil.core.config import Variant
 from hil.core.errors import ConfigError
 from hil.results.metrics import balance_figures, step_figures
+from hil.results.references import LawReference
 from hil.results.rundir import Trace
-from plant_emulator.build import build_plant
 from plant_emulator.mechanisms.base import FloatArray
 from plant_emulator.plant import CoupledPlant
 
@@ -38,15 +39,14 @@ def scalings(plant: CoupledPlant, passive_cpr: int) -> tuple[FloatArray, FloatAr
     return res, nm_per_pm, nm_per_pm * 1000.0
 
 
-def tip_tracking(mechanism: Any, reference: Any, t: FloatArray, q: FloatArray) -> dict[str, float]:
-    """Tip tracking figures of joint positions ``q`` (rad, shape (m, n)) at times ``t`` (s).
+def tip_tracking(mechanism: Any, want: FloatArray, q: FloatArray) -> dict[str, float]:
+    """Tip tracking figures of joint positions ``q`` (rad, shape (m, n)) against the target tip
+    poses ``want`` (shape (m, 3): the path's ``(x_r, y_r, ψ_r)`` at the same samples).
 
     The tip pose of each sample, ``mechanism.tip_pose(q)`` = ``(x, y, ψ)`` (m, m, rad), is
-    compared with the path's ``reference.pose(t)``: the position error is the distance
-    ``‖(x, y) − (x_r, y_r)‖`` (m), the angle error ``wrap(ψ − ψ_r)`` (rad); RMS and largest
-    magnitude over all samples.
+    compared with the target: the position error is the distance ``‖(x, y) − (x_r, y_r)‖`` (m),
+    the angle error ``wrap(ψ − ψ_r)`` (rad); RMS and largest magnitude over all samples.
     """
-    want = np.asarray(reference.pose(t), dtype=float)
     got = np.array([mechanism.tip_pose(qk) for qk in q])
     dist = np.hypot(got[:, 0] - want[:, 0], got[:, 1] - want[:, 1])
     ang = np.abs(wrap_angle(got[:, 2] - want[:, 2]))
@@ -59,59 +59,68 @@ def tip_tracking(mechanism: Any, reference: Any, t: FloatArray, q: FloatArray) -
 
 
 def figures(
-    v: Variant, tr: Trace, controller: Any
+    v: Variant, tr: Trace, plant: CoupledPlant, law: LawReference | None
 ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
-    """The ``metrics`` and ``estimator`` records of one variant's trace."""
-    plant = build_plant(v.plant)
+    """The ``metrics`` and ``estimator`` records of one variant's trace.
+
+    ``plant`` is the variant's plant model (its mechanism, drives and encoders), ``law`` what
+    the law followed during the run (:class:`~hil.results.references.LawReference`, recorded
+    with it; None where the run recorded none: the figures then have no reference to measure
+    against).
+    """
     mech = plant.mechanism
     metrics: list[dict[str, Any]] = []
     base = {"variant": v.name, **v.labels}
+    name = law.name if law is not None else "unknown"
+    if law is not None and len(law.t) != len(tr.t):
+        law = law.rows(slice(0, len(tr.t)))
     if v.metrics.kind == "step":
-        ref = getattr(controller, "reference", None)
-        joints = getattr(controller, "joints", list(mech.actuated))
+        joints = law.controlled(mech.actuated) if law is not None else list(mech.actuated)
         names = v.metrics.joints or tuple(mech.joint_names[j] for j in joints)
-        r = ref(tr.t[-1]) if ref is not None else np.zeros(len(joints))
-        r0 = ref.initial if isinstance(ref, StepReference) else tr.q_meas[0, joints]
-        for name in names:
-            j = mech.joint_names.index(name)
+        final = law.final if law is not None else None
+        r = final if final is not None else np.zeros(len(joints))
+        initial = law.initial if law is not None else None
+        r0 = initial if initial is not None else tr.q_meas[0, joints]
+        for joint in names:
+            j = mech.joint_names.index(joint)
             k = list(joints).index(j)
             sfig = step_figures(
                 tr.t,
                 tr.q_meas[:, j],
-                float(tr.q_meas[0, j] if ref is None else r0[k]),
+                float(tr.q_meas[0, j] if final is None else r0[k]),
                 float(r[k]),
                 v.metrics.settle_band,
             )
             metrics.append(
                 {
                     "kind": "step",
-                    "controller": v.labels.get("controller", controller.name),
+                    "controller": v.labels.get("controller", name),
                     **base,
-                    "joint": name,
+                    "joint": joint,
                     "quantity": "position",
                     "reference": float(r[k]),
                     **sfig.as_dict(),
                 }
             )
     elif v.metrics.kind == "balance":
-        q_eq = getattr(controller, "q_eq", mech.home)
+        q_eq = law.q_eq if law is not None and law.q_eq is not None else mech.home
         err = wrap_angle(tr.q_meas - q_eq)
         fig = balance_figures(
             tr.t, err, tr.v_kf, tr.tau_cmd, v.metrics.angle_tol, v.metrics.speed_tol
         )
         drives = "ideal" if not plant.servo else "servo"
+        gain = (law.gain_name if law is not None else None) or "design"
         metrics.append(
             {
                 "kind": "balance",
                 **base,
                 "drives": v.labels.get("drives", drives),
-                "gain": v.labels.get("gain", getattr(controller, "gain_name", "design")),
+                "gain": v.labels.get("gain", gain),
                 **fig.as_dict(),
             }
         )
     elif v.metrics.kind == "tracking":
-        ref = getattr(controller, "reference", None)
-        if not (hasattr(ref, "pose") and hasattr(mech, "tip_pose")):
+        if law is None or law.tip_pose is None or not hasattr(mech, "tip_pose"):
             raise ConfigError(
                 f"variant {v.name!r}: metrics.kind = 'tracking' needs a mechanism with a tool tip "
                 "and a controller following a tip path (reference.kind = 'tip_path')"
@@ -119,10 +128,10 @@ def figures(
         metrics.append(
             {
                 "kind": "tracking",
-                "controller": v.labels.get("controller", controller.name),
+                "controller": v.labels.get("controller", name),
                 **base,
                 "quantity": "tip",
-                **tip_tracking(mech, ref, tr.t, tr.q_meas),
+                **tip_tracking(mech, law.tip_pose, tr.q_meas),
             }
         )
     res, _, _ = scalings(plant, v.plant.passive_encoder_cpr)

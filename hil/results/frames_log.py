@@ -187,7 +187,7 @@ def frames_summary(path: Path, period: float, bitrate: float = 1e6) -> dict[str,
     out["sync"] = sum(
         1 for m in messages if m.arbitration_id == cob_ids.SYNC and not m.is_extended_id
     )
-    cycles = frames_by_cycle(messages)
+    cycles = frames_by_cycle(messages, sync_id=cob_ids.SYNC)
     loads = cycle_loads(cycles, bitrate=bitrate, period=period)
     if loads:
         pct = np.array([c.load_pct for c in loads])

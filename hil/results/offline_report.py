@@ -2,13 +2,22 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from controllers.build import build_controller
 from hil.core.config import Scenario
-from hil.results.rundir import REPORT_JSON, REPORT_MD, Trace, trace_file, write_json
-from plant_emulator.build import build_plant
+from hil.results.references import LawReference
+from hil.results.rundir import (
+    PLOTS_DIR,
+    REPORT_JSON,
+    REPORT_MD,
+    Trace,
+    reference_file,
+    trace_file,
+    write_json,
+)
+from plant_emulator.plant import CoupledPlant
 
 __all__ = ["write_run"]
 
@@ -16,23 +25,31 @@ __all__ = ["write_run"]
 def write_run(
     out: Path,
     report: dict[str, Any],
-    traces: dict[str, Trace],
+    traces: Mapping[str, Trace],
+    references: Mapping[str, LawReference],
     scenario: Scenario | None = None,
     *,
+    plants: Mapping[str, CoupledPlant] | None = None,
     recording: bool = True,
     plots: bool = True,
 ) -> None:
-    """Write ``report.json`` and one ``trace_<variant>.npz`` per variant into ``out``.
+    """Write ``report.json`` and per variant its trace ``trace_<variant>.npz`` and what its law
+    followed ``reference_<variant>.npz`` into ``out``.
 
-    With the ``scenario`` also: per variant a rerun recording ``<variant>.rrd`` (its own
-    recording id) and the plots ``plots/<variant>/*.png``, the variants' step responses side by
-    side (``plots/step_response_variants.png``), and ``report.md`` linking them.
+    With the ``scenario`` and the ``plants`` the runs were made on also: per variant a rerun
+    recording ``<variant>.rrd`` (its own recording id) and the plots ``plots/<variant>/*.png``,
+    the variants' step responses side by side (``plots/step_response_variants.png``), and
+    ``report.md`` linking them.
     """
     out.mkdir(parents=True, exist_ok=True)
     for name, tr in traces.items():
         tr.save(out / trace_file(name))
-    if scenario is not None:
-        _outputs(out, report, traces, scenario, recording=recording, plots=plots)
+        if name in references:
+            references[name].save(out / reference_file(name))
+    if scenario is not None and plants is not None:
+        _outputs(
+            out, report, traces, references, plants, scenario, recording=recording, plots=plots
+        )
     write_json(out / REPORT_JSON, report)
     if scenario is not None:
         _write_markdown(out / REPORT_MD, report)
@@ -41,18 +58,15 @@ def write_run(
 def _outputs(
     out: Path,
     report: dict[str, Any],
-    traces: dict[str, Trace],
+    traces: Mapping[str, Trace],
+    laws: Mapping[str, LawReference],
+    plants: Mapping[str, CoupledPlant],
     scenario: Scenario,
     *,
     recording: bool,
     plots: bool,
 ) -> None:
     """Recordings and plots of an offline run (``report["recordings"]``, ``report["plots"]``)."""
-    laws = {
-        v.name: build_controller(v.controller, build_plant(v.plant))
-        for v in scenario.variants
-        if v.name in traces
-    }
     if recording:
         report["recordings"] = []
     if plots:
@@ -60,6 +74,7 @@ def _outputs(
     for v in scenario.variants:
         if v.name not in traces:
             continue
+        tr, plant, law = traces[v.name], plants[v.name], laws.get(v.name)
         if recording:
             from hil.results.rerun_recording import (
                 close_recording,
@@ -70,10 +85,16 @@ def _outputs(
 
             rid = recording_id(scenario.name, v.name, "offline")
             rec = open_for_variant(
-                v, scenario.name, "offline", path=out / f"{v.name}.rrd", recording=rid
+                v,
+                scenario.name,
+                "offline",
+                mechanism=plant.mechanism,
+                q0=tr.q_true[0] if len(tr.t) else plant.mechanism.home,
+                path=out / f"{v.name}.rrd",
+                recording=rid,
             )
             try:
-                record_trace(rec, v, traces[v.name], law=laws[v.name])
+                record_trace(rec, v, tr, plant=plant, law=law)
             finally:
                 close_recording(rec)
             report["recordings"].append(
@@ -84,12 +105,13 @@ def _outputs(
 
             metrics = [m for m in report.get("metrics", []) if m.get("variant") == v.name]
             drawn = run_plots(
-                out / "plots" / v.name,
+                out / PLOTS_DIR / v.name,
                 v,
                 scenario.spec,
-                RunData("offline", traces[v.name], metrics=metrics),
+                RunData("offline", tr, metrics=metrics),
                 title=f"{scenario.name} / {v.name}: offline run",
-                law=laws[v.name],
+                plant=plant,
+                law=law,
             )
             report["plots"] += [
                 {
@@ -103,12 +125,13 @@ def _outputs(
         from hil.results.plots import variants_plot
 
         both = variants_plot(
-            out / "plots",
+            out / PLOTS_DIR,
             scenario.variants,
             traces,
             laws,
             scenario.spec,
             title=f"{scenario.name}: step responses of every variant, offline",
+            plants=plants,
         )
         if both is not None:
             report["plots"].insert(

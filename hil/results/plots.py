@@ -37,10 +37,10 @@ from matplotlib.ticker import NullLocator
 from hil.core.config import Variant
 from hil.results.drawing import drawing, tip
 from hil.results.figures import rms
-from hil.results.references import StepLevels, reference_series, step_levels, tip_reference
+from hil.results.references import LawReference, StepLevels
 from hil.results.summary import format_value
-from plant_emulator.build import build_plant
 from plant_emulator.mechanisms.base import FloatArray, Mechanism
+from plant_emulator.plant import CoupledPlant
 
 __all__ = ["Plot", "RunData", "markdown", "run_plots", "variants_plot"]
 
@@ -417,7 +417,8 @@ def run_plots(
     run: RunData,
     *,
     title: str,
-    law: Any = None,
+    plant: CoupledPlant,
+    law: LawReference | None = None,
     offline: RunData | None = None,
 ) -> list[Plot]:
     """Draw every plot of ``run`` (beside ``offline`` where given) into ``out_dir``.
@@ -433,8 +434,10 @@ def run_plots(
     run, offline : RunData
     title : str
         The run, written under every figure.
-    law : object, optional
-        The control law, for its reference (see :mod:`hil.results.references`).
+    plant : CoupledPlant
+        The variant's plant model, as the run built it (its mechanism draws the motion).
+    law : LawReference, optional
+        What the law followed, as the run recorded it (see :mod:`hil.results.references`).
 
     Returns
     -------
@@ -442,7 +445,6 @@ def run_plots(
         In the order a report shows them.
     """
     out_dir.mkdir(parents=True, exist_ok=True)
-    plant = build_plant(variant.plant)
     mech = plant.mechanism
     names = list(mech.joint_names)
     drives = [names[j] for j in mech.actuated]
@@ -451,7 +453,9 @@ def run_plots(
     plots: list[Plot] = []
     if len(t) < 2:
         return plots
-    ref = reference_series(law, t, mech.n, tr.q_meas) if law is not None else None
+    if law is not None and len(law.t) != len(t):
+        law = law.rows(slice(0, len(t)))
+    ref = law.series(mech.n, tr.q_meas) if law is not None else None
 
     def target(name: str, caption: str) -> tuple[Path, str]:
         p = out_dir / f"{name}.png"
@@ -464,7 +468,7 @@ def run_plots(
     thick: dict[str, Any] = {"color": _TRUE, "lw": 3.0, "alpha": 0.55}
     thin: dict[str, Any] = {"color": _BUS, "lw": 1.1}
     if variant.metrics.kind == "step" and law is not None:
-        levels = step_levels(law, tr.q_meas, float(t[-1]), mech.n)
+        levels = law.step_levels(tr.q_meas)
         if variant.metrics.joints:
             levels = [lv for lv in levels if names[lv.joint] in variant.metrics.joints]
         if levels:
@@ -532,7 +536,7 @@ def run_plots(
     q_draw = tr.q_true if _finite(tr.q_true) else tr.q_meas
     good = np.all(np.isfinite(q_draw), axis=1)
     if mech.n > 1 and good.sum() >= 2:  # a bare shaft has nothing to show
-        tip_ref = tip_reference(law, t) if law is not None else None
+        tip_ref = law.tip_pose if law is not None else None
         mechanism_plot(
             *target("mechanism", "The mechanism at a few instants, and the tool tip's path"),
             mech,
@@ -582,19 +586,24 @@ def variants_plot(
     out_dir: Path,
     variants: Sequence[Variant],
     traces: Mapping[str, Any],
-    laws: Mapping[str, Any],
+    laws: Mapping[str, LawReference],
     spec: Mapping[str, float],
     *,
     title: str,
+    plants: Mapping[str, CoupledPlant],
 ) -> Plot | None:
-    """The step responses of all step variants side by side (one axis per stepped joint)."""
+    """The step responses of all step variants side by side (one axis per stepped joint).
+
+    ``laws``: what each variant's law followed (recorded with its run); ``plants``: each
+    variant's plant model, as its run built it.
+    """
     steps = [v for v in variants if v.metrics.kind == "step" and v.name in traces]
     if len(steps) < 2:
         return None
     v0 = steps[0]
-    mech = build_plant(v0.plant).mechanism
+    mech = plants[v0.name].mechanism
     tr0 = traces[v0.name]
-    levels = step_levels(laws[v0.name], tr0.q_meas, float(tr0.t[-1]), mech.n)
+    levels = laws[v0.name].step_levels(tr0.q_meas)
     if not levels:
         return None
     colours = colormaps["tab10"]

@@ -1,70 +1,34 @@
-"""The reference a control law follows, as time series (for plots and recordings). Pure.
+"""What a control law followed during a run, recorded with the run. Pure.
 
-A law exposes what it follows by convention (see :mod:`controllers.base`): ``reference`` (a
-callable ``r(t)``, rad, one value per joint of ``joints``; evaluated at all times at once by its
-``series(t)`` where it has one, as :class:`~controllers.reference.Reference` does) for tracking
-laws, ``q_eq`` (rad, all coordinates) for a regulator such as the LQR; a tip-path reference also
-has ``pose(t)``. A law that exposes neither has no reference, and nothing is drawn for it.
+A law exposes what it follows through the protocols of :mod:`controllers.base`:
+:class:`~controllers.base.Tracking` (``reference``, a callable ``r(t)`` in rad, one value per
+joint of ``joints``, evaluated at all times at once by its ``series(t)`` where it has one, as
+:class:`~controllers.reference.Reference` does), :class:`~controllers.base.Regulating`
+(``q_eq``, rad, every coordinate; the LQR), and a tip path's :class:`~controllers.base.TipPath`
+(``pose(t)``). A law that exposes none of them has no reference, and nothing is drawn for it.
+
+The process that runs the law samples it once, at the run's cycle times, into a
+:class:`LawReference` (:meth:`LawReference.of`) and writes it beside its records; the figures,
+plots and recordings read that record and never need the law (nor rebuild it from the config).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from controllers.base import wrap_angle
+from controllers.base import Controller, Regulating, TipPath, Tracking, wrap_angle
 from controllers.reference import StepReference
 from plant_emulator.mechanisms.base import FloatArray
 
-__all__ = ["StepLevels", "reference_series", "step_levels", "tip_reference"]
+__all__ = ["TIP_PATH_SAMPLES", "LawReference", "StepLevels"]
 
-
-def reference_series(
-    law: Any, t: FloatArray, n: int, q: FloatArray | None = None
-) -> FloatArray | None:
-    """The reference of every coordinate at the times ``t`` (s).
-
-    A regulator's ``q_eq`` is an angle the law reaches by wrapped errors (``q_eq`` and
-    ``q_eq ± 2π`` are the same target): given the measured positions ``q`` (rad, shape
-    (len(t), n)), it is returned on the branch nearest to them, ``q + wrap(q_eq − q)``, so that
-    it is drawn where the motion goes.
-
-    Returns
-    -------
-    ndarray, shape (len(t), n), rad, or None
-        NaN on coordinates the law does not follow; ``None`` when the law has no reference.
-    """
-    t = np.asarray(t, dtype=float)
-    ref = getattr(law, "reference", None)
-    if callable(ref):
-        joints = list(getattr(law, "joints", range(n)))
-        out = np.full((len(t), n), np.nan)
-        if len(t):
-            series = getattr(ref, "series", None)
-            if callable(series):  # a Reference: all samples at once
-                out[:, joints] = np.asarray(series(t), dtype=float)
-            else:  # a plain callable r(t): one sample at a time
-                out[:, joints] = np.array([np.asarray(ref(float(tk)), dtype=float) for tk in t])
-        return out
-    q_eq = getattr(law, "q_eq", None)
-    if q_eq is not None:
-        r = np.tile(np.asarray(q_eq, dtype=float), (len(t), 1))
-        if q is not None:
-            qq = np.asarray(q, dtype=float).reshape(len(t), n)
-            r = np.where(np.isfinite(qq), qq + wrap_angle(r - qq), r)
-        return r
-    return None
-
-
-def tip_reference(law: Any, t: FloatArray) -> FloatArray | None:
-    """The tip pose ``(x, y, ψ)`` (m, m, rad) of a tip-path reference at ``t``, shape (m, 3)."""
-    ref = getattr(law, "reference", None)
-    pose = getattr(ref, "pose", None)
-    if pose is None:
-        return None
-    return np.asarray(pose(np.asarray(t, dtype=float)), dtype=float).reshape(-1, 3)
+#: points of a tip path's static drawing
+TIP_PATH_SAMPLES = 400
 
 
 @dataclass(frozen=True)
@@ -76,22 +40,155 @@ class StepLevels:
     final: float
 
 
-def step_levels(law: Any, q_meas: FloatArray, t_end: float, n: int) -> list[StepLevels]:
-    """Initial and final value of each stepped joint, the way
-    :func:`hil.results.figures.figures` takes them: the final value is ``r(t_end)``; the initial
-    value is the step reference's ``initial``, or the first measured position for any other
-    reference."""
-    ref = getattr(law, "reference", None)
-    if not callable(ref):
-        return []
-    joints = list(getattr(law, "joints", range(n)))
-    final = np.asarray(ref(t_end), dtype=float)
-    initial = (
-        np.asarray(ref.initial, dtype=float)
-        if isinstance(ref, StepReference)
-        else q_meas[0, joints]
-    )
-    return [
-        StepLevels(j, float(np.broadcast_to(initial, final.shape)[k]), float(final[k]))
-        for k, j in enumerate(joints)
-    ]
+@dataclass(frozen=True)
+class LawReference:
+    """A law's reference sampled at a run's cycle times, and what the figures need of the law.
+
+    Attributes
+    ----------
+    t : ndarray, shape (m,)
+        The cycle times (s).
+    name : str
+        The law's short name (``Controller.name``).
+    gain_name : str or None
+        A regulator's gain label (``paper``, ``coupled_lqr``), where the law has one.
+    joints : tuple of int, or None
+        The coordinates a tracking law controls (None: the law does not say; the actuated ones).
+    reference : ndarray, shape (m, len(joints)), or None
+        ``r(t)`` of a tracking law (rad).
+    final : ndarray, shape (len(joints),), or None
+        ``r`` at the last cycle time, evaluated as the law evaluates it (rad).
+    initial : ndarray, shape (len(joints),), or None
+        A step reference's initial value (rad); None for other references (a step figure then
+        starts from the first measured position).
+    q_eq : ndarray, shape (n,), or None
+        A regulator's equilibrium (rad).
+    tip_pose : ndarray, shape (m, 3), or None
+        A tip path's target pose ``(x, y, ψ)`` (m, m, rad) at each cycle.
+    tip_path : ndarray, shape (TIP_PATH_SAMPLES, 2), or None
+        The whole tip path ``(x, y)`` (m), from its first to its last waypoint, for drawing.
+    """
+
+    t: FloatArray
+    name: str
+    gain_name: str | None = None
+    joints: tuple[int, ...] | None = None
+    reference: FloatArray | None = None
+    final: FloatArray | None = None
+    initial: FloatArray | None = None
+    q_eq: FloatArray | None = None
+    tip_pose: FloatArray | None = None
+    tip_path: FloatArray | None = None
+
+    @classmethod
+    def of(cls, law: Controller, t: FloatArray, *, tip_path: bool = True) -> LawReference:
+        """Sample what ``law`` follows at the times ``t`` (s) (``tip_path``: with the whole
+        path of a tip-path reference, for its drawing)."""
+        t = np.asarray(t, dtype=float)
+        joints = getattr(law, "joints", None)
+        out: dict[str, Any] = {
+            "t": t,
+            "name": law.name,
+            "gain_name": getattr(law, "gain_name", None),
+            "joints": None if joints is None else tuple(int(j) for j in joints),
+        }
+        if isinstance(law, Tracking) and callable(law.reference):
+            ref = law.reference
+            series = getattr(ref, "series", None)
+            if not len(t):
+                out["reference"] = np.zeros((0, len(np.atleast_1d(ref(0.0)))))
+            elif callable(series):  # a Reference: all samples at once
+                out["reference"] = np.asarray(series(t), dtype=float)
+            else:  # a plain callable r(t): one sample at a time
+                out["reference"] = np.array([np.asarray(ref(float(tk)), dtype=float) for tk in t])
+            if len(t):
+                out["final"] = np.atleast_1d(np.asarray(ref(float(t[-1])), dtype=float))
+            if isinstance(ref, StepReference):
+                k = out["reference"].shape[1]
+                out["initial"] = np.array(np.broadcast_to(np.asarray(ref.initial, float), (k,)))
+            if isinstance(ref, TipPath):
+                out["tip_pose"] = np.asarray(ref.pose(t), dtype=float).reshape(-1, 3)
+            if isinstance(ref, TipPath) and tip_path:
+                w = np.asarray(ref.waypoint_times, dtype=float)
+                tt = np.linspace(float(w[0]), float(w[-1]), TIP_PATH_SAMPLES)
+                out["tip_path"] = np.asarray(ref.pose(tt), dtype=float)[:, :2]
+        elif isinstance(law, Regulating) and law.q_eq is not None:
+            out["q_eq"] = np.asarray(law.q_eq, dtype=float)
+        return cls(**out)
+
+    # -- what the figures, plots and recordings ask ------------------------------------------
+    def controlled(self, default: Sequence[int]) -> list[int]:
+        """The coordinates the law controls: its ``joints``, else ``default``."""
+        return list(self.joints) if self.joints is not None else list(default)
+
+    def series(self, n: int, q: FloatArray | None = None) -> FloatArray | None:
+        """The reference of every coordinate at the record's times.
+
+        A regulator's ``q_eq`` is given on the branch nearest to the measured positions ``q``
+        (rad, shape (m, n)), ``q + wrap(q_eq − q)``, so that it is drawn where the motion goes.
+
+        Returns
+        -------
+        ndarray, shape (m, n), rad, or None
+            NaN on coordinates the law does not follow; None when it has no reference.
+        """
+        m = len(self.t)
+        if self.reference is not None:
+            out = np.full((m, n), np.nan)
+            if m:
+                out[:, self.controlled(range(n))] = self.reference
+            return out
+        if self.q_eq is not None:
+            r = np.tile(self.q_eq, (m, 1))
+            if q is not None:
+                qq = np.asarray(q, dtype=float).reshape(m, n)
+                r = np.where(np.isfinite(qq), qq + wrap_angle(r - qq), r)
+            return r
+        return None
+
+    def step_levels(self, q_meas: FloatArray) -> list[StepLevels]:
+        """Initial and final value of each stepped joint, the way the step figures
+        (:func:`hil.results.figures.figures`) take them: the final value is ``r`` at the last
+        cycle; the initial value is the step reference's ``initial``, or the first measured
+        position for any other reference."""
+        if self.final is None:
+            return []
+        joints = self.controlled(range(q_meas.shape[1]))
+        initial = self.initial if self.initial is not None else q_meas[0, joints]
+        return [
+            StepLevels(j, float(initial[k]), float(self.final[k])) for k, j in enumerate(joints)
+        ]
+
+    def rows(self, index: Any) -> LawReference:
+        """The record at some of its cycles (``index`` into ``t``: a slice or an index array)."""
+        out = {f.name: getattr(self, f.name) for f in fields(self)}
+        for key in ("t", "reference", "tip_pose"):
+            if out[key] is not None:
+                out[key] = out[key][index]
+        return LawReference(**out)
+
+    # -- the file ----------------------------------------------------------------------------
+    def save(self, path: Path) -> None:
+        """Write the record as ``.npz`` (absent fields are left out)."""
+        arrays: dict[str, Any] = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if v is not None:
+                arrays[f.name] = np.asarray(v)
+        np.savez_compressed(path, **arrays)
+
+    @classmethod
+    def load(cls, path: Path) -> LawReference | None:
+        """A record written by :meth:`save`, or None if the file is missing or unreadable."""
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                data = dict(z)
+        except (OSError, ValueError):
+            return None
+        out: dict[str, Any] = {k: data.get(k) for k in (f.name for f in fields(cls))}
+        out["name"] = str(out["name"])
+        if out["gain_name"] is not None:
+            out["gain_name"] = str(out["gain_name"])
+        if out["joints"] is not None:
+            out["joints"] = tuple(int(j) for j in out["joints"])
+        return cls(**out)

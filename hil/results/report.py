@@ -1,9 +1,11 @@
 """The report of a bus run: ``report.json`` and ``report.md``, from the run directory's files.
 
-Inputs (all written by the run's processes): ``control.npz`` / ``control.json`` (the controller's
-per-cycle records), ``truth.npz`` (the emulator's true states), ``frames.blf`` (every frame, by the
+Inputs (all written by the run's processes, :mod:`hil.results.rundir`): ``control.npz`` /
+``control.json`` (the controller's per-cycle records) and ``control_reference.npz`` (what its law
+followed), ``truth.npz`` (the emulator's true states), ``frames.blf`` (every frame, by the
 recorder), ``offline.json`` and ``offline_trace.npz`` (the same variant run offline, for
-comparison). A missing file is not an error: the report says what it lacks, and a failed run
+comparison); and the plant model the run built, handed down (nothing is rebuilt from the
+configuration). A missing file is not an error: the report says what it lacks, and a failed run
 still gets its report. The plots (:mod:`hil.results.plots`) go to ``plots/`` and are linked from
 ``report.md``.
 """
@@ -17,11 +19,11 @@ from typing import Any
 
 import numpy as np
 
-from controllers.build import build_controller
 from hil.core.config import Scenario, Variant
 from hil.core.spec import verdicts
 from hil.results.figures import figures
 from hil.results.frames_log import frames_summary, sidecar_path
+from hil.results.references import LawReference
 from hil.results.rundir import (
     BUS_LOAD_PER_CYCLE,
     CONTROL,
@@ -37,12 +39,13 @@ from hil.results.rundir import (
     load_json,
     load_npz,
     load_trace,
+    reference_path,
     summary_path,
     write_json,
 )
 from hil.results.timing import percentiles
-from plant_emulator.build import build_plant
 from plant_emulator.mechanisms.base import FloatArray
+from plant_emulator.plant import CoupledPlant
 
 __all__ = ["TIMING_FIGURES", "build_report", "write_markdown"]
 
@@ -82,13 +85,18 @@ def build_report(
     run_dir: Path,
     scenario: Scenario,
     variant: Variant,
+    plant: CoupledPlant,
     *,
     mode: str,
     bus: str,
     failure: str | None = None,
     exit_codes: dict[str, int | None] | None = None,
 ) -> dict[str, Any]:
-    """Assemble the report of the run in ``run_dir`` (and write report.json and report.md)."""
+    """Assemble the report of the run in ``run_dir`` (and write report.json and report.md).
+
+    ``plant`` is the variant's plant model as the run built it (its mechanism and encoders, for
+    the figures and the drawings); what the law followed is read from the run's files.
+    """
     failures = [failure] if failure else []
     report: dict[str, Any] = {
         "schema_version": SCHEMA_VERSION,
@@ -107,11 +115,13 @@ def build_report(
         failures.append(f"controller: {ctl_summary['error']}")
     report["cycles"] = len(control["t"]) if control is not None else 0
     report["metrics"], report["estimator"] = [], []
-    tr, law = None, None
+    tr = None
+    law = LawReference.load(reference_path(run_dir / CONTROL))
     if control is not None and report["cycles"] > 0:
         tr = _trace(control, truth, report["cycles"])
-        law = build_controller(variant.controller, build_plant(variant.plant))
-        report["metrics"], est = figures(variant, tr, law)
+        if law is None:
+            failures.append("no record of what the law followed (control_reference.npz missing)")
+        report["metrics"], est = figures(variant, tr, plant, law)
         report["estimator"] = est
         report["timing"] = {name: percentiles(control[name]) for name in TIMING_FIGURES}
         report["deadline_misses"] = int(np.sum(control["deadline_miss"]))
@@ -158,7 +168,7 @@ def build_report(
     if control is not None and tr is not None and report["cycles"] > 1:
         try:
             report["plots"] = _plots(
-                run_dir, scenario, variant, report, control, truth, per_cycle, tr, law
+                run_dir, scenario, variant, plant, report, control, truth, per_cycle, tr, law
             )
         except Exception as err:  # a plot that fails must not cost the run its report
             log.exception("plots failed")
@@ -173,12 +183,13 @@ def _plots(
     run_dir: Path,
     scenario: Scenario,
     variant: Variant,
+    plant: CoupledPlant,
     report: dict[str, Any],
     control: dict[str, Any],
     truth: dict[str, Any] | None,
     per_cycle: list[float],
     tr: Trace,
-    law: Any,
+    law: LawReference | None,
 ) -> list[dict[str, str]]:
     """Draw the run's plots into ``run_dir/plots``; returns ``[{file, caption}]``."""
     from hil.results.plots import RunData, run_plots
@@ -206,6 +217,7 @@ def _plots(
         scenario.spec,
         run,
         title=f"{scenario.name} / {variant.name}: {report['mode']} run on {report['bus']}",
+        plant=plant,
         law=law,
         offline=offline,
     )

@@ -65,9 +65,9 @@ from drives.cia402 import state_from_statusword
 from hil.core.config import Variant
 from hil.core.errors import ProtocolError
 from hil.results.drawing import bounds, drawing
-from hil.results.references import reference_series, tip_reference
-from plant_emulator.build import build_plant, initial_state
+from hil.results.references import LawReference
 from plant_emulator.mechanisms.base import FloatArray, Mechanism
+from plant_emulator.plant import CoupledPlant
 
 __all__ = [
     "BATCH_INTERVAL_S",
@@ -89,6 +89,7 @@ __all__ = [
     "recording_id",
     "recording_name",
     "start_rerun",
+    "viewer_listening",
 ]
 
 log = logging.getLogger("hil.results.rerun_recording")
@@ -156,7 +157,7 @@ def open_recording(
     sinks: list[Any] = []
     if path is not None:
         sinks.append(rr.FileSink(str(path)))
-    if viewer_url and _listening(viewer_url):
+    if viewer_url and viewer_listening(viewer_url):
         sinks.append(rr.GrpcSink(viewer_url))
     elif viewer_url:
         log.warning("no rerun viewer listens at %s: recording to the files only", viewer_url)
@@ -166,7 +167,7 @@ def open_recording(
     return rec
 
 
-def _listening(url: str) -> bool:
+def viewer_listening(url: str) -> bool:
     """Whether something accepts connections at the host and port of ``url``."""
     u = urllib.parse.urlparse(url)
     try:
@@ -199,7 +200,7 @@ def start_rerun(port: int, *args: str, timeout_s: float = 15.0) -> subprocess.Po
         start_new_session=True,
     )
     deadline = time.monotonic() + timeout_s
-    while not _listening(f"rerun+http://127.0.0.1:{port}/proxy"):
+    while not viewer_listening(f"rerun+http://127.0.0.1:{port}/proxy"):
         if proc.poll() is not None:
             raise HilError(f"rerun exited with {proc.returncode} before it listened on {port}")
         if time.monotonic() > deadline:
@@ -518,8 +519,8 @@ class ControllerLog:
         All coordinates; the joint of each drive, in drive order.
     period : float
         Control period (s).
-    law : object, optional
-        The control law, for its reference (see :mod:`hil.results.references`).
+    tip_path : ndarray, shape (p, 2), optional
+        A tip-path reference's whole path (m), drawn once (``LawReference.tip_path``).
     prefix : str
         Entity path prefix.
     """
@@ -531,7 +532,7 @@ class ControllerLog:
         drive_names: Sequence[str],
         period: float,
         *,
-        law: Any = None,
+        tip_path: FloatArray | None = None,
         prefix: str = "",
         draw_period: float = DRAW_PERIOD_S,
     ) -> None:
@@ -539,7 +540,6 @@ class ControllerLog:
         self.joint_names = list(joint_names)
         self.drive_names = list(drive_names)
         self.period = period
-        self.law = law
         self.prefix = prefix
         self.sent = 0
         self.draw_every = max(1, round(draw_period / period))
@@ -566,15 +566,12 @@ class ControllerLog:
         for k, name in enumerate((*TIMING, "deadline_miss", "missing_frames")):
             _series_style(rec, f"{p}timing/{name}", name.replace("_", " "), _colour(k), 1.0)
         # the target tip is drawn in the bus run's own mechanism view only, never the offline one
-        self._tip_ref = None if prefix else _tip_reference(law)
-        if self._tip_ref is not None:
+        self._draw_tip = tip_path is not None and not prefix
+        if self._draw_tip:
             _mirror(rec, p)
-            t_end = float(self._tip_ref.waypoint_times[-1])
-            tt = np.linspace(float(self._tip_ref.waypoint_times[0]), t_end, 400)
-            path = np.asarray(self._tip_ref.pose(tt))[:, :2]
             rec.log(
                 f"{p}mechanism/reference_path",
-                rr.LineStrips2D([path], colors=[_REF], radii=0.002),
+                rr.LineStrips2D([np.asarray(tip_path)], colors=[_REF], radii=0.002),
                 static=True,
             )
             rec.log(
@@ -593,12 +590,14 @@ class ControllerLog:
         *,
         statusword: FloatArray | None = None,
         timing: Mapping[str, FloatArray] | None = None,
+        law: LawReference | None = None,
     ) -> None:
         """Send the next ``len(position)`` rows (one per control cycle).
 
         ``position`` (rad), ``velocity``, ``velocity_fd`` (rad/s): shape (m, n);
         ``torque_cmd``, ``torque_meas`` (N·m), ``statusword``: shape (m, n_act); ``timing``:
-        name -> shape (m,) (µs, or counts for ``deadline_miss`` and ``missing_frames``).
+        name -> shape (m,) (µs, or counts for ``deadline_miss`` and ``missing_frames``);
+        ``law``: what the law followed at these rows' cycles (its reference is drawn).
         """
         n = len(self.joint_names)
         position = np.asarray(position, dtype=float).reshape(-1, n)
@@ -610,7 +609,7 @@ class ControllerLog:
         idx = _indexes(cycles, per)  # once per batch, for every entity without NaN rows
         velocity = np.asarray(velocity, dtype=float).reshape(m, n)
         velocity_fd = np.asarray(velocity_fd, dtype=float).reshape(m, n)
-        ref = None if self.law is None else reference_series(self.law, cycles * per, n, position)
+        ref = None if law is None else law.series(n, position)
         for j, name in enumerate(self.joint_names):
             _scalars(rec, f"{p}joints/{name}/position", cycles, per, position[:, j], idx)
             _scalars(rec, f"{p}joints/{name}/velocity_kf", cycles, per, velocity[:, j], idx)
@@ -631,10 +630,10 @@ class ControllerLog:
             _scalars(
                 rec, f"{p}timing/{name}", cycles, per, np.asarray(v, dtype=float).reshape(m), idx
             )
-        if self._tip_ref is not None:
+        if self._draw_tip and law is not None and law.tip_pose is not None:
             rows = np.nonzero(cycles % self.draw_every == 0)[0]
-            pose = tip_reference(self.law, cycles[rows] * per) if len(rows) else None
-            if pose is not None:
+            pose = law.tip_pose[rows]
+            if len(rows):
                 rec.send_columns(
                     f"{p}mechanism/reference_tip",
                     indexes=_indexes(cycles[rows], per),
@@ -668,12 +667,6 @@ class ControllerLog:
                 indexes=_indexes(cycles[rows], self.period),
                 columns=rr.TextLog.columns(text=texts, level=["INFO"] * len(texts)),
             )
-
-
-def _tip_reference(law: Any) -> Any:
-    """The law's tip-path reference (it has ``pose(t)``), or None."""
-    ref = getattr(law, "reference", None)
-    return ref if hasattr(ref, "pose") and hasattr(ref, "waypoint_times") else None
 
 
 class BatchSender:
@@ -725,29 +718,39 @@ def open_for_variant(
     scenario: str,
     mode: str,
     *,
+    mechanism: Mechanism,
+    q0: FloatArray,
     path: Path | None,
     recording: str,
     viewer_url: str | None = None,
 ) -> rr.RecordingStream:
-    """:func:`open_recording` with the application id, name and blueprint of a scenario variant."""
-    plant = build_plant(variant.plant)
-    q0 = initial_state(plant, variant.plant)[: plant.n]
+    """:func:`open_recording` with the application id, name and blueprint of a scenario variant
+    (``mechanism`` and its initial position ``q0``, rad, as the run built them)."""
     return open_recording(
         path,
         application=application_id(scenario),
         recording=recording,
         name=recording_name(scenario, variant.name, mode),
-        blueprint=blueprint(plant.mechanism, q0, drive_names(plant.mechanism)),
+        blueprint=blueprint(mechanism, q0, drive_names(mechanism)),
         viewer_url=viewer_url,
     )
 
 
-def open_for_process(args: Any, scenario: str, variant: Variant) -> rr.RecordingStream:
+def open_for_process(
+    args: Any, scenario: str, variant: Variant, mechanism: Mechanism, q0: FloatArray
+) -> rr.RecordingStream:
     """The recording of one bus process (``hil emulate``/``hil control``) from its arguments:
     ``--rrd``, ``--recording-id`` (the run's, from ``hil run``; else its own), ``--viewer``."""
     rid = args.recording_id or recording_id(scenario, variant.name, args.mode)
     return open_for_variant(
-        variant, scenario, args.mode, path=args.rrd, recording=rid, viewer_url=args.viewer
+        variant,
+        scenario,
+        args.mode,
+        mechanism=mechanism,
+        q0=q0,
+        path=args.rrd,
+        recording=rid,
+        viewer_url=args.viewer,
     )
 
 
@@ -756,14 +759,14 @@ def record_trace(
     variant: Variant,
     trace: Any,
     *,
-    law: Any = None,
+    plant: CoupledPlant,
+    law: LawReference | None = None,
     prefix: str = "",
     draw: bool = True,
 ) -> None:
     """Log an offline run's :class:`~hil.results.rundir.Trace`: its truth as the emulator
     would, its measurements, estimates and commands as the controller would (no drive states, no
-    bus)."""
-    plant = build_plant(variant.plant)
+    bus). ``plant``: the variant's plant, as the run built it; ``law``: what its law followed."""
     mech = plant.mechanism
     names = drive_names(mech)
     period = variant.control.period_s
@@ -771,7 +774,8 @@ def record_trace(
     truth = TruthLog(rec, mech, names, plant.servo, period, q0=q0, prefix=prefix)
     truth.send(trace.q_true, trace.qd_true, trace.current)
     truth.finish()
-    ctl = ControllerLog(rec, mech.joint_names, names, period, law=law, prefix=prefix)
+    tip_path = law.tip_path if law is not None else None
+    ctl = ControllerLog(rec, mech.joint_names, names, period, tip_path=tip_path, prefix=prefix)
     ctl.send(
         trace.q_meas,
         trace.v_kf,
@@ -779,4 +783,5 @@ def record_trace(
         trace.tau_cmd,
         trace.tau_meas,
         timing={"compute_us": np.asarray(trace.compute_s) * 1e6},
+        law=law,
     )

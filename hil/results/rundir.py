@@ -7,14 +7,17 @@ A bus run (``hil run``) writes:
 ``control.npz``, ``.json``  the controller's per-cycle records and its summary
 ``truth.npz``, ``.json``    the emulator's true states and its per-cycle bus load
 ``frames.blf``, ``.json``   every frame on the bus, and the recorder's summary
-``offline.json``            the same variant run offline (report); ``offline_trace.npz``
+``control_reference.npz``   what the law followed (the controller's, beside its records)
+``offline.json``            the same variant run offline (report); ``offline_trace.npz``,
+                            ``offline_reference.npz``
 ``report.json``, ``.md``    the report; ``bus_load_per_cycle.npy``; ``plots/*.png``
 ``*.rrd``                   the rerun recording, one file per process
 ``*.log``                   each child process's log
 =========================== ===================================================================
 
-An offline run (``hil simulate --out``) writes ``report.json``, ``report.md``, one
-``trace_<variant>.npz`` (:class:`Trace`) and one ``<variant>.rrd`` per variant, and ``plots/``.
+An offline run (``hil simulate --out``) writes ``report.json``, ``report.md``, per variant
+``trace_<variant>.npz`` (:class:`Trace`), ``reference_<variant>.npz`` and ``<variant>.rrd``, and
+``plots/``.
 Readers return ``None`` for a file that is missing or cannot be read (a failed run still gets its
 report, which says what it lacks).
 """
@@ -35,6 +38,7 @@ __all__ = [
     "BUS_LOAD_PER_CYCLE",
     "CONTROL",
     "FRAMES_LOG",
+    "OFFLINE_REFERENCE",
     "OFFLINE_REPORT",
     "OFFLINE_TRACE",
     "PLOTS_DIR",
@@ -48,6 +52,9 @@ __all__ = [
     "load_json",
     "load_npz",
     "load_trace",
+    "reference_file",
+    "reference_path",
+    "summary_path",
     "trace_file",
     "write_json",
     "write_json_atomic",
@@ -61,9 +68,11 @@ CONTROL = "control.npz"
 #: the emulator's true states (``.npz``; its bus load is the ``.json`` beside it)
 TRUTH = "truth.npz"
 FRAMES_LOG = "frames.blf"
-#: the same variant run offline, in a bus run's directory (written by ``hil run``)
+#: the same variant run offline, in a bus run's directory (written by ``hil run``): its report,
+#: its trace and what its law followed
 OFFLINE_REPORT = "offline.json"
 OFFLINE_TRACE = "offline_trace.npz"
+OFFLINE_REFERENCE = "offline_reference.npz"
 REPORT_JSON = "report.json"
 REPORT_MD = "report.md"
 BUS_LOAD_PER_CYCLE = "bus_load_per_cycle.npy"
@@ -73,6 +82,17 @@ PLOTS_DIR = "plots"
 def trace_file(variant: str) -> str:
     """The trace of one variant in an offline run's directory."""
     return f"trace_{variant}.npz"
+
+
+def reference_file(variant: str) -> str:
+    """What the law of one variant followed, in an offline run's directory."""
+    return f"reference_{variant}.npz"
+
+
+def reference_path(records: Path) -> Path:
+    """What the law followed (a :class:`~hil.results.references.LawReference`), written by the
+    controller process beside its records (``control.npz`` -> ``control_reference.npz``)."""
+    return records.with_name(f"{records.stem}_reference.npz")
 
 
 def summary_path(records: Path) -> Path:

@@ -91,6 +91,18 @@ class Gymnast(Mechanism):
         self._diag = np.diag_indices(n)
 
     @property
+    def coupling(self) -> FloatArray:
+        """``D`` (kg·m², shape (4, 4)): the mass matrix in absolute angles is
+        ``M_φ[a, b] = D[a, b] cos(φ_a − φ_b) + δ_ab I_a``."""
+        return self._D
+
+    @property
+    def gravity_moments(self) -> FloatArray:
+        """``g_k`` (N·m, shape (4,)): the gravity torque on absolute angle ``φ_k`` is
+        ``g_k sin(φ_k)`` (``m_k a_k + l_k`` times the mass beyond link ``k``, times ``g``)."""
+        return self._gk
+
+    @property
     def home(self) -> FloatArray:
         """The handstand, ``[π, 0, 0, 0]`` (rad)."""
         return np.array([np.pi, 0.0, 0.0, 0.0])

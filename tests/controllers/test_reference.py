@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import numpy as np
 import pytest
@@ -136,8 +137,9 @@ def test_series_is_bit_identical_to_sample_by_sample(exc: Excavator) -> None:
     """``series(t)`` (what the recordings use) gives exactly what ``r(t)`` gives per sample."""
     from types import SimpleNamespace
 
+    from controllers.base import Controller
     from controllers.reference import Reference, StepReference, TableReference
-    from hil.results.references import reference_series
+    from hil.results.references import LawReference
 
     t = np.concatenate([np.linspace(-0.1, 0.8, 251), [0.0, 0.2, 0.6, 10.0]])
     step = StepReference(value=np.array([0.3, -0.7]), initial=np.array([0.1, 0.0]), t0=0.2)
@@ -154,6 +156,10 @@ def test_series_is_bit_identical_to_sample_by_sample(exc: Excavator) -> None:
     for ref in (step, table, tip, Looped()):
         per_sample = np.array([np.asarray(ref(float(tk)), dtype=float) for tk in t])
         np.testing.assert_array_equal(ref.series(t), per_sample)
-        law = SimpleNamespace(reference=ref, joints=[0, 2] if ref is not tip else [0, 1, 2])
-        plain = SimpleNamespace(reference=lambda tk, r=ref: r(tk), joints=law.joints)
-        np.testing.assert_array_equal(reference_series(law, t, 3), reference_series(plain, t, 3))
+        joints = [0, 2] if ref is not tip else [0, 1, 2]
+        law = SimpleNamespace(name="law", reference=ref, joints=joints)
+        plain = SimpleNamespace(name="plain", reference=lambda tk, r=ref: r(tk), joints=joints)
+        np.testing.assert_array_equal(
+            LawReference.of(cast(Controller, law), t).series(3),
+            LawReference.of(cast(Controller, plain), t).series(3),
+        )

@@ -13,9 +13,8 @@ from scipy.interpolate import PchipInterpolator
 from controllers.base import wrap_angle
 from hil.core.config import ControlConfig, MetricsConfig, load_scenario
 from hil.core.errors import ConfigError
-from hil.processes.offline import run_variant, simulate
+from hil.processes.offline import OfflineRun, run_variant, simulate
 from hil.results.figures import figures
-from hil.results.rundir import Trace
 from hil.results.summary import format_summary
 from plant_emulator.mechanisms import Excavator
 
@@ -33,7 +32,7 @@ TIP_RMS_M, TIP_MAX_M = 6e-3, 10e-3
 ANGLE_RMS_RAD, ANGLE_MAX_RAD = 0.025, 0.05
 
 
-Run = tuple[dict[str, Any], dict[str, Trace]]
+Run = tuple[dict[str, Any], dict[str, OfflineRun]]
 
 
 @pytest.fixture(scope="module")
@@ -67,7 +66,7 @@ def test_step_scenario_reports_every_joint_for_every_controller(
     for v in scenario.variants:
         assert v.plant.initial_position is not None
         np.testing.assert_allclose(np.array(v.plant.initial_position), exc.home, atol=1e-15)
-        np.testing.assert_allclose(traces[v.name].q_true[0], exc.home, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(traces[v.name].trace.q_true[0], exc.home, rtol=0, atol=1e-15)
         assert [d.gear_ratio for d in v.plant.drives] == list(exc.gear_ratios)
     steps = np.array([recs[("fuzzy_pid", j)]["reference"] for j in JOINTS]) - exc.home
     np.testing.assert_allclose(np.degrees(steps), [-15.0, 10.0, 8.0], atol=1e-9)
@@ -87,8 +86,8 @@ def test_fuzzy_pid_steps_reach_their_references(step_run: Run) -> None:
 
 
 def test_step_motions_stay_inside_the_workspace(step_run: Run, exc: Excavator) -> None:
-    for name, tr in step_run[1].items():
-        assert all(exc.in_workspace(q) for q in tr.q_true[::5]), name
+    for name, run in step_run[1].items():
+        assert all(exc.in_workspace(q) for q in run.trace.q_true[::5]), name
 
 
 def test_dig_starts_on_its_path(exc: Excavator) -> None:
@@ -119,7 +118,7 @@ def test_tracking_record_is_the_tip_error_of_the_measured_joints(
     ref = load_scenario(SCENARIOS / "excavator_dig.toml").raw["controller"]["params"]["reference"]
     assert ref["interpolation"] == "pchip"
     path = PchipInterpolator(ref["times"], ref["waypoints"], axis=0)
-    tr = traces["fuzzy_pid"]
+    tr = traces["fuzzy_pid"].trace
     want = path(np.clip(tr.t, ref["times"][0], ref["times"][-1]))
     got = np.array([exc.tip_pose(q) for q in tr.q_meas])
     dist = np.hypot(got[:, 0] - want[:, 0], got[:, 1] - want[:, 1])
@@ -146,9 +145,9 @@ def test_tracking_metrics_need_a_tip_path() -> None:
         metrics=dataclasses.replace(v.metrics, kind="tracking"),
     )
     assert isinstance(v.metrics, MetricsConfig)
-    tr, controller = run_variant(v)
+    run = run_variant(v)
     with pytest.raises(ConfigError, match=r"tracking.*tip path"):
-        figures(v, tr, controller)
+        figures(v, run.trace, run.plant, run.reference)
 
 
 def test_unknown_metrics_kind_lists_tracking(tmp_path: Path) -> None:

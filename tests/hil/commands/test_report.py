@@ -61,9 +61,17 @@ def test_offline_run_rebuilt_from_its_traces(tmp_path: Path) -> None:
             for v in sc.variants[:1]
         ),
     )
-    report, traces = simulate(sc)
+    report, runs = simulate(sc)
     out = tmp_path / "off"
-    write_run(out, report, traces, sc, recording=False)
+    write_run(
+        out,
+        report,
+        {name: r.trace for name, r in runs.items()},
+        {name: r.reference for name, r in runs.items()},
+        sc,
+        plants={name: r.plant for name, r in runs.items()},
+        recording=False,
+    )
     before = json.loads((out / "report.json").read_text())
     shutil.rmtree(out / "plots")
     (out / "report.md").unlink()

@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 from matplotlib.image import imread
 
-from controllers.build import build_controller
 from hil.core.config import load_scenario
 from hil.processes.offline import run_variant
 from hil.results.figures import figures
@@ -22,8 +21,6 @@ from hil.results.plots import (
     step_response_plot,
     variants_plot,
 )
-from hil.results.references import step_levels, tip_reference
-from plant_emulator.build import build_plant
 
 SCENARIOS = Path(__file__).resolve().parents[3] / "scenarios"
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -46,15 +43,21 @@ def _is_png(path: Path, min_bytes: int = 15_000) -> bool:
 def motor() -> tuple[Any, Any, Any, Any]:
     sc, variants = _short("motor_step.toml", 0.2)
     v = variants[0]
-    tr, law = run_variant(v)
-    return sc, v, tr, law
+    run = run_variant(v)
+    return sc, v, run.trace, run
 
 
 def test_offline_run_gets_every_plot(tmp_path: Path, motor: Any) -> None:
-    sc, v, tr, law = motor
-    metrics, _ = figures(v, tr, law)
+    sc, v, tr, run = motor
+    metrics, _ = figures(v, tr, run.plant, run.reference)
     plots = run_plots(
-        tmp_path / "plots", v, sc.spec, RunData("offline", tr, metrics=metrics), title="t", law=law
+        tmp_path / "plots",
+        v,
+        sc.spec,
+        RunData("offline", tr, metrics=metrics),
+        title="t",
+        plant=run.plant,
+        law=run.reference,
     )
     names = [p.name for p in plots]
     assert names == [
@@ -73,7 +76,7 @@ def test_offline_run_gets_every_plot(tmp_path: Path, motor: Any) -> None:
 
 
 def test_bus_data_add_the_bus_plots_and_the_offline_run(tmp_path: Path, motor: Any) -> None:
-    sc, v, tr, law = motor
+    sc, v, tr, run = motor
     rng = np.random.default_rng(0)
     m = len(tr.t)
     timing = {
@@ -89,7 +92,16 @@ def test_bus_data_add_the_bus_plots_and_the_offline_run(tmp_path: Path, motor: A
         bus_load_pct=25 + rng.random(m),
         realtime=True,
     )
-    plots = run_plots(tmp_path, v, sc.spec, bus, title="t", law=law, offline=RunData("off", tr))
+    plots = run_plots(
+        tmp_path,
+        v,
+        sc.spec,
+        bus,
+        title="t",
+        plant=run.plant,
+        law=run.reference,
+        offline=RunData("off", tr),
+    )
     names = {p.name for p in plots}
     assert {"timing", "bus_load", "step_response"} <= names
     for p in plots:
@@ -99,9 +111,9 @@ def test_bus_data_add_the_bus_plots_and_the_offline_run(tmp_path: Path, motor: A
 def test_the_step_targets_are_drawn(tmp_path: Path, motor: Any) -> None:
     """The same response with and without the spec's targets: the pixels differ where the
     overshoot limit and the rise-time limit are drawn."""
-    sc, v, tr, law = motor
-    mech = build_plant(v.plant).mechanism
-    levels = step_levels(law, tr.q_meas, float(tr.t[-1]), mech.n)
+    sc, _, tr, run = motor
+    mech = run.plant.mechanism
+    levels = run.reference.step_levels(tr.q_meas)
     assert [(lv.initial, lv.final) for lv in levels] == [(0.0, 1.0)]
     runs = [("run", "tab:blue", "-", tr.t, tr.q_meas)]
     for name, spec in (("with", sc.spec), ("without", {})):
@@ -119,24 +131,26 @@ def test_the_step_targets_are_drawn(tmp_path: Path, motor: Any) -> None:
 
 def test_variants_side_by_side(tmp_path: Path) -> None:
     sc, variants = _short("motor_step.toml", 0.1)
-    traces, laws = {}, {}
-    for v in variants:
-        traces[v.name], laws[v.name] = run_variant(v)
-    plot = variants_plot(tmp_path, variants, traces, laws, sc.spec, title="t")
+    runs = {v.name: run_variant(v) for v in variants}
+    traces = {name: r.trace for name, r in runs.items()}
+    laws = {name: r.reference for name, r in runs.items()}
+    plants = {name: r.plant for name, r in runs.items()}
+    plot = variants_plot(tmp_path, variants, traces, laws, sc.spec, title="t", plants=plants)
     assert plot is not None
     assert _is_png(plot.path)
-    one = variants_plot(tmp_path, variants[:1], traces, laws, sc.spec, title="t")
+    one = variants_plot(tmp_path, variants[:1], traces, laws, sc.spec, title="t", plants=plants)
     assert one is None  # nothing to set beside
 
 
 def test_mechanism_plot_for_the_excavator(tmp_path: Path) -> None:
     _, variants = _short("excavator_dig.toml", 0.1)
     v = variants[0]
-    tr, _ = run_variant(v)
-    law = build_controller(v.controller, build_plant(v.plant))
-    tip = tip_reference(law, tr.t)
+    run = run_variant(v)
+    tr = run.trace
+    tip = run.reference.tip_pose
     assert tip is not None
-    mechanism_plot(tmp_path / "m.png", "t", build_plant(v.plant).mechanism, tr.t, tr.q_true, tip)
+    assert run.reference.tip_path is not None
+    mechanism_plot(tmp_path / "m.png", "t", run.plant.mechanism, tr.t, tr.q_true, tip)
     assert _is_png(tmp_path / "m.png")
 
 

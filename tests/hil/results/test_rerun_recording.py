@@ -16,7 +16,7 @@ import time
 import warnings
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import pyarrow as pa
@@ -178,7 +178,15 @@ def test_batches_and_one_send_record_the_same_values(tmp_path: Path) -> None:
     files = {}
     for name, cuts in (("once", [m]), ("batches", [1, 10, 20, m])):
         path = tmp_path / f"{name}.rrd"
-        rec = open_for_variant(v, sc.name, "lockstep", path=path, recording=f"rid-{name}")
+        rec = open_for_variant(
+            v,
+            sc.name,
+            "lockstep",
+            mechanism=mech,
+            q0=mech.home,
+            path=path,
+            recording=f"rid-{name}",
+        )
         truth = TruthLog(rec, mech, drive_names(mech), plant.servo, period, q0=q[0])
         ctl = ControllerLog(rec, mech.joint_names, drive_names(mech), period)
         a = 0
@@ -213,10 +221,14 @@ def test_offline_excavator_recording_draws_bucket_and_tip_path(tmp_path: Path) -
     sc = load_scenario(SCENARIOS / "excavator_dig.toml")
     v = sc.variants[0]
     v = dataclasses.replace(v, control=dataclasses.replace(v.control, duration_s=0.1))
-    tr, law = run_variant(v)
+    run = run_variant(v)
+    tr, law = run.trace, cast(Any, run.law)  # a fuzzy-PID law: it has a reference
     path = tmp_path / "dig.rrd"
-    rec = open_for_variant(v, sc.name, "offline", path=path, recording="dig-1")
-    record_trace(rec, v, tr, law=law)
+    mech = run.plant.mechanism
+    rec = open_for_variant(
+        v, sc.name, "offline", mechanism=mech, q0=tr.q_true[0], path=path, recording="dig-1"
+    )
+    record_trace(rec, v, tr, plant=run.plant, law=run.reference)
     close_recording(rec)
     rrd = Rrd(path)
     assert rrd.recordings == [(application_id("excavator_dig"), "dig-1")]
@@ -226,7 +238,7 @@ def test_offline_excavator_recording_draws_bucket_and_tip_path(tmp_path: Path) -
         rrd.static
     )
     # the tip drawn is the model's tip of the true state at that cycle
-    exc = build_plant(v.plant).mechanism
+    exc = mech
     tips = rrd.column("/mechanism/tip", "Points2D:positions")
     cycles = rrd.column("/mechanism/tip", CYCLE)
     k = cycles.index(10)
@@ -377,10 +389,13 @@ def test_a_viewer_that_is_not_there_costs_the_files_nothing(
     path = tmp_path / "r.rrd"
     t0 = time.monotonic()
     with caplog.at_level("WARNING", logger="hil.results.rerun_recording"):
+        mech = build_plant(v.plant).mechanism
         rec = open_for_variant(
             v,
             sc.name,
             "lockstep",
+            mechanism=mech,
+            q0=mech.home,
             path=path,
             recording="r",
             viewer_url=f"rerun+http://127.0.0.1:{port}/proxy",
