@@ -34,10 +34,11 @@ def run(args: argparse.Namespace) -> int:
     from hil.processes.bus_plan import NodeIds
     from hil.processes.controller import ControllerProcess
     from hil.transport.bus import open_bus
-    from plant_emulator.build import build_mechanism
+    from plant_emulator.build import build_plant
 
     stop, scenario, variant, spec = start_child(args, "control")
-    mech = build_mechanism(variant.plant)
+    design = build_plant(variant.plant)  # the design model, built once, handed down
+    mech = design.mechanism
     ids = NodeIds.for_plant(len(mech.actuated), len(mech.passive))
     status = 0
     with open_bus(spec) as bus:
@@ -46,6 +47,7 @@ def run(args: argparse.Namespace) -> int:
             bus,
             args.mode,
             ids,
+            design=design,
             poll_us=args.poll_us,
             compensate_delay=not args.no_delay_compensation,
             progress=args.progress,

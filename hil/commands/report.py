@@ -129,7 +129,7 @@ def _rebuild_offline(
     run_dir: Path, old: dict[str, Any], scenario_path: Path | None
 ) -> dict[str, Any]:
     from hil.results.figures import figures
-    from hil.results.offline_report import write_run
+    from hil.results.offline_report import VariantRun, write_run
     from hil.results.references import LawReference
     from hil.results.rundir import SCHEMA_VERSION, load_trace, reference_file, trace_file
     from plant_emulator.build import build_plant
@@ -137,17 +137,15 @@ def _rebuild_offline(
     scenario = _scenario(old.get("scenario_path"), scenario_path, run_dir / "report.json")
     metrics: list[dict[str, Any]] = []
     estimator: list[dict[str, Any]] = []
-    traces, references, plants = {}, {}, {}
+    runs = {}
     for v in scenario.variants:
         tr = load_trace(run_dir / trace_file(v.name))
         if tr is None:
             continue
-        traces[v.name] = tr
-        plants[v.name] = build_plant(v.plant)  # the variant's model, built once, handed down
+        plant = build_plant(v.plant)  # the variant's model, built once, handed down
         law = LawReference.load(run_dir / reference_file(v.name))
-        if law is not None:
-            references[v.name] = law
-        m, e = figures(v, tr, plants[v.name], law)
+        runs[v.name] = VariantRun(plant, tr, law)
+        m, e = figures(v, tr, plant, law)
         metrics += m
         estimator += e
     report = {
@@ -159,5 +157,5 @@ def _rebuild_offline(
         "estimator": estimator,
         "run_dir": str(run_dir),
     }
-    write_run(run_dir, report, traces, references, scenario, plants=plants, recording=False)
+    write_run(run_dir, report, runs, scenario, recording=False)
     return report

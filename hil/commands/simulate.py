@@ -45,16 +45,7 @@ def run(args: argparse.Namespace) -> int:
     report, runs = simulate(scenario)
     out = args.out or Path("runs") / f"{scenario.name}-offline-{time.strftime('%Y%m%d-%H%M%S')}"
     report["run_dir"] = str(out)
-    write_run(
-        out,
-        report,
-        {name: r.trace for name, r in runs.items()},
-        {name: r.reference for name, r in runs.items()},
-        scenario,
-        plants={name: r.plant for name, r in runs.items()},
-        recording=not args.no_recording,
-        plots=not args.no_plots,
-    )
+    write_run(out, report, runs, scenario, recording=not args.no_recording, plots=not args.no_plots)
     if args.json:
         json.dump(report, sys.stdout, allow_nan=False)
         sys.stdout.write("\n")

@@ -1,24 +1,8 @@
-"""The ground floor: the error tree, the scenario configuration and its validation, the spec.
+"""The ground floor: the error tree (:mod:`~hil.core.errors`), the scenario configuration and its
+validation (:mod:`~hil.core.config`), the specification's targets and verdicts
+(:mod:`~hil.core.spec`).
 
 Imports nothing of the bench; every other package may import it.
 """
 
-from hil.core.errors import (
-    BusError,
-    BusTimeoutError,
-    ConfigError,
-    HilError,
-    ModelError,
-    ProtocolError,
-    SingularityError,
-)
-
-__all__ = [
-    "BusError",
-    "BusTimeoutError",
-    "ConfigError",
-    "HilError",
-    "ModelError",
-    "ProtocolError",
-    "SingularityError",
-]
+__all__: list[str] = []

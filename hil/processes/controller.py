@@ -76,6 +76,7 @@ from hil.results.rundir import reference_path
 from hil.transport.bus import LOCKSTEP_POLL_US, recv_polling
 from plant_emulator.build import build_plant
 from plant_emulator.mechanisms.base import FloatArray
+from plant_emulator.plant import CoupledPlant
 
 __all__ = ["ControllerProcess", "DriveScaling"]
 
@@ -211,6 +212,9 @@ class ControllerProcess:
     nodes : NodeIds
         The node ids of the drives (actuated joints, in order) and the encoders (passive joints);
         with the period, the run's :class:`~hil.processes.bus_plan.BusPlan`.
+    design : CoupledPlant, optional
+        The design model of the variant's plant, where the caller built it already (else built
+        here): what the law is designed on and the drives are checked against, never stepped.
     """
 
     def __init__(
@@ -220,6 +224,7 @@ class ControllerProcess:
         mode: Mode,
         nodes: NodeIds,
         *,
+        design: CoupledPlant | None = None,
         tpdo_deadline: float = 0.6,
         watchdog_s: float = 1.0,
         poll_us: float = LOCKSTEP_POLL_US,
@@ -240,7 +245,7 @@ class ControllerProcess:
         self.poll_s = poll_us * 1e-6 if mode == "lockstep" else 0.0
         self.compensate_delay = compensate_delay
         self.progress = progress
-        self.design = build_plant(variant.plant)
+        self.design = build_plant(variant.plant) if design is None else design
         mech = self.design.mechanism
         if len(nodes.drives) != len(mech.actuated) or len(nodes.encoders) != len(mech.passive):
             raise HilError(

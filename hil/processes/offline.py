@@ -21,6 +21,7 @@ from controllers.build import build_controller, build_estimator
 from controllers.cycle import ControlCycle
 from hil.core.config import Scenario, Variant
 from hil.results.figures import figures, scalings
+from hil.results.offline_report import VariantRun
 from hil.results.references import LawReference
 from hil.results.rundir import SCHEMA_VERSION, Trace
 from plant_emulator.build import build_plant, initial_state
@@ -31,15 +32,13 @@ __all__ = ["OfflineRun", "run_variant", "simulate"]
 
 
 @dataclass(frozen=True)
-class OfflineRun:
+class OfflineRun(VariantRun):
     """One variant run offline: the plant and the law built for it, its trace, and what the law
     followed (sampled at the trace's times), for the figures, recordings and plots."""
 
-    variant: Variant
-    plant: CoupledPlant
-    law: Controller
-    trace: Trace
     reference: LawReference
+    variant: Variant
+    law: Controller
 
 
 def run_variant(
@@ -93,7 +92,13 @@ def run_variant(
         # with pdo_delay the previous cycle's command acts in this period, as over the bus
         x = plant.step(x, u if pdo_delay else out.torque, period)
         u = out.torque
-    return OfflineRun(v, plant, controller, tr, LawReference.of(controller, tr.t))
+    return OfflineRun(
+        plant=plant,
+        trace=tr,
+        reference=LawReference.of(controller, tr.t),
+        variant=v,
+        law=controller,
+    )
 
 
 def simulate(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -19,37 +20,42 @@ from hil.results.rundir import (
 )
 from plant_emulator.plant import CoupledPlant
 
-__all__ = ["write_run"]
+__all__ = ["VariantRun", "write_run"]
+
+
+@dataclass(frozen=True)
+class VariantRun:
+    """One variant's run, as the writer needs it: the plant it ran on, its trace, and what its
+    law followed (None where nothing was recorded)."""
+
+    plant: CoupledPlant
+    trace: Trace
+    reference: LawReference | None
 
 
 def write_run(
     out: Path,
     report: dict[str, Any],
-    traces: Mapping[str, Trace],
-    references: Mapping[str, LawReference],
+    runs: Mapping[str, VariantRun],
     scenario: Scenario | None = None,
     *,
-    plants: Mapping[str, CoupledPlant] | None = None,
     recording: bool = True,
     plots: bool = True,
 ) -> None:
     """Write ``report.json`` and per variant its trace ``trace_<variant>.npz`` and what its law
     followed ``reference_<variant>.npz`` into ``out``.
 
-    With the ``scenario`` and the ``plants`` the runs were made on also: per variant a rerun
-    recording ``<variant>.rrd`` (its own recording id) and the plots ``plots/<variant>/*.png``,
-    the variants' step responses side by side (``plots/step_response_variants.png``), and
-    ``report.md`` linking them.
+    With the ``scenario`` also: per variant a rerun recording ``<variant>.rrd`` (its own
+    recording id) and the plots ``plots/<variant>/*.png``, the variants' step responses side by
+    side (``plots/step_response_variants.png``), and ``report.md`` linking them.
     """
     out.mkdir(parents=True, exist_ok=True)
-    for name, tr in traces.items():
-        tr.save(out / trace_file(name))
-        if name in references:
-            references[name].save(out / reference_file(name))
-    if scenario is not None and plants is not None:
-        _outputs(
-            out, report, traces, references, plants, scenario, recording=recording, plots=plots
-        )
+    for name, run in runs.items():
+        run.trace.save(out / trace_file(name))
+        if run.reference is not None:
+            run.reference.save(out / reference_file(name))
+    if scenario is not None:
+        _outputs(out, report, runs, scenario, recording=recording, plots=plots)
     write_json(out / REPORT_JSON, report)
     if scenario is not None:
         _write_markdown(out / REPORT_MD, report)
@@ -58,9 +64,7 @@ def write_run(
 def _outputs(
     out: Path,
     report: dict[str, Any],
-    traces: Mapping[str, Trace],
-    laws: Mapping[str, LawReference],
-    plants: Mapping[str, CoupledPlant],
+    runs: Mapping[str, VariantRun],
     scenario: Scenario,
     *,
     recording: bool,
@@ -72,9 +76,9 @@ def _outputs(
     if plots:
         report["plots"] = []
     for v in scenario.variants:
-        if v.name not in traces:
+        if v.name not in runs:
             continue
-        tr, plant, law = traces[v.name], plants[v.name], laws.get(v.name)
+        tr, plant, law = runs[v.name].trace, runs[v.name].plant, runs[v.name].reference
         if recording:
             from hil.results.rerun_recording import (
                 close_recording,
@@ -127,11 +131,11 @@ def _outputs(
         both = variants_plot(
             out / PLOTS_DIR,
             scenario.variants,
-            traces,
-            laws,
+            {name: r.trace for name, r in runs.items()},
+            {name: r.reference for name, r in runs.items() if r.reference is not None},
             scenario.spec,
             title=f"{scenario.name}: step responses of every variant, offline",
-            plants=plants,
+            plants={name: r.plant for name, r in runs.items()},
         )
         if both is not None:
             report["plots"].insert(

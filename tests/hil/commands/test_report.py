@@ -63,15 +63,7 @@ def test_offline_run_rebuilt_from_its_traces(tmp_path: Path) -> None:
     )
     report, runs = simulate(sc)
     out = tmp_path / "off"
-    write_run(
-        out,
-        report,
-        {name: r.trace for name, r in runs.items()},
-        {name: r.reference for name, r in runs.items()},
-        sc,
-        plants={name: r.plant for name, r in runs.items()},
-        recording=False,
-    )
+    write_run(out, report, runs, sc, recording=False)
     before = json.loads((out / "report.json").read_text())
     shutil.rmtree(out / "plots")
     (out / "report.md").unlink()
