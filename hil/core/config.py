@@ -30,10 +30,12 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 __all__ = [
+    "MECHANISMS",
     "ControlConfig",
     "ControllerConfig",
     "DriveModelConfig",
     "EstimatorConfig",
+    "MechanismEntry",
     "MetricsConfig",
     "PlantConfig",
     "Scenario",
@@ -215,6 +217,25 @@ def _check_finite(v: Any, where: str, source: str) -> None:
             _check_finite(x, f"{where}[{i}]", source)
 
 
+# -- the mechanisms a scenario may name -------------------------------------------------------
+@dataclass(frozen=True)
+class MechanismEntry:
+    """A mechanism a scenario may name: its model class (``"module:Class"``, imported only when
+    a plant is built, by :mod:`plant_emulator.build`) and its number of actuated coordinates
+    (what the ``[[plant.drives]]`` of a scenario are checked against at loading)."""
+
+    model: str
+    actuated: int
+
+
+#: ``plant.mechanism`` name -> its entry; the one list of the mechanisms the bench knows
+MECHANISMS: Mapping[str, MechanismEntry] = {
+    "shaft": MechanismEntry("plant_emulator.mechanisms.shaft:Shaft", 1),
+    "gymnast": MechanismEntry("plant_emulator.mechanisms.gymnast:Gymnast", 3),
+    "excavator": MechanismEntry("plant_emulator.mechanisms.excavator:Excavator", 3),
+}
+
+
 # -- the configuration -----------------------------------------------------------------------
 @dataclass(frozen=True)
 class DriveModelConfig:
@@ -367,7 +388,7 @@ def _merge(base: Any, over: Any) -> Any:
 
 
 def _plant(t: _Table) -> PlantConfig:
-    mechanism = t.string("mechanism", choices=("shaft", "gymnast", "excavator"))
+    mechanism = t.string("mechanism", choices=tuple(MECHANISMS))
     params = t.free("mechanism_params")
     initial_position = t.vector("initial_position")
     initial_velocity = t.vector("initial_velocity")
@@ -375,7 +396,7 @@ def _plant(t: _Table) -> PlantConfig:
     drives_raw = t.raw("drives", None)
     if drives_raw is not None and not isinstance(drives_raw, list):
         raise t.err("drives", "must be an array of tables ([[plant.drives]])")
-    n_act = _ACTUATED[mechanism]
+    n_act = MECHANISMS[mechanism].actuated
     if drives_raw is None:
         drives_raw = [{}] * n_act
     if len(drives_raw) != n_act:
@@ -399,10 +420,6 @@ def _plant(t: _Table) -> PlantConfig:
     )
     t.done()
     return out
-
-
-#: actuated coordinates of each mechanism (checked against the model when it is built)
-_ACTUATED = {"shaft": 1, "gymnast": 3, "excavator": 3}
 
 
 def _variant(
