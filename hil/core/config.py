@@ -49,8 +49,9 @@ SCHEMA_VERSION = 1
 
 
 def scenario_dir() -> Path:
-    """The shipped ``scenarios/`` folder (next to the packages in a source checkout)."""
-    return Path(__file__).resolve().parent.parent / "scenarios"
+    """The shipped ``scenarios/`` folder (next to the packages in a source checkout:
+    ``hil/core/config.py`` -> ``scenarios/``)."""
+    return Path(__file__).resolve().parents[2] / "scenarios"
 
 
 def default_scenario_path(name: str = "motor_step") -> Path:

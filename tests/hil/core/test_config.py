@@ -90,3 +90,12 @@ def test_bad_scenarios_name_the_key(tmp_path: Path, edit: str, match: str) -> No
 def test_missing_file(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="scenario file not found"):
         load_scenario(tmp_path / "nope.toml")
+
+
+def test_the_default_scenario_is_the_shipped_motor_step() -> None:
+    """``hil run`` and ``hil simulate`` without a scenario find the shipped one."""
+    from hil.core.config import default_scenario_path, scenario_dir
+
+    assert scenario_dir() == SCENARIOS
+    assert default_scenario_path() == SCENARIOS / "motor_step.toml"
+    assert load_scenario(default_scenario_path()).name == "motor_step"
