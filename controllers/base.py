@@ -18,7 +18,7 @@ from __future__ import annotations
 import importlib
 import importlib.util
 from abc import ABC, abstractmethod
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
@@ -172,6 +172,9 @@ class Controller(ABC):
 
     #: short name used in reports (``fuzzy_pid``, ``lqr``, ...)
     name: str = "controller"
+    #: the coordinates a tracking law controls (indices into ``plant.joint_names``), one per
+    #: value of its reference; None: the actuated ones (:attr:`PlantInfo.actuated`)
+    joints: Sequence[int] | None = None
 
     def __init__(self, plant: PlantInfo, **params: Any) -> None:
         if params:

@@ -35,6 +35,7 @@ drive's power-on mapping too), little endian, synchronous (transmission type 1):
 
 from __future__ import annotations
 
+import math
 import operator
 import struct
 import threading
@@ -71,6 +72,7 @@ __all__ = [
     "DEFAULT_DRIVE_TPDOS",
     "DEFAULT_ENCODER_TPDOS",
     "DriveClient",
+    "DriveScaling",
     "DriveStartup",
     "EncoderClient",
     "EncoderStartup",
@@ -396,6 +398,30 @@ def _getter(names: Sequence[str]) -> Callable[[Setpoint], tuple[int | None, ...]
 
         return one
     return cast("Callable[[Setpoint], tuple[int | None, ...]]", get)
+
+
+@dataclass(frozen=True)
+class DriveScaling:
+    """What a CiA 402 drive's own objects say about its units (:meth:`DriveClient.read_scaling`).
+
+    Attributes: the rated torque (0x6076, N·m, motor side) and current (0x6075, A), the largest
+    torque (0x6072, per mille of the rated torque), the encoder increments per motor revolution
+    (0x608F) and the gear ratio (0x6091, motor revolutions per shaft revolution).
+    """
+
+    rated_torque_nm: float  # 0x6076, motor side
+    rated_current_a: float  # 0x6075
+    max_torque_permille: int  # 0x6072
+    increments_per_rev: float  # 0x608F: increments per motor revolution
+    gear_ratio: float  # 0x6091: motor revolutions per shaft revolution
+
+    @property
+    def joint_rad_per_increment(self) -> float:
+        return 2.0 * math.pi / (self.increments_per_rev * self.gear_ratio)
+
+    @property
+    def joint_nm_per_permille(self) -> float:
+        return self.gear_ratio * self.rated_torque_nm / 1000.0
 
 
 class NodeClient:
@@ -748,6 +774,18 @@ class DriveClient(NodeClient):
         super().__init__(network, config, object_dictionary=object_dictionary)
         self._controlword: int | None = None
 
+    def read_scaling(self) -> DriveScaling:
+        """The drive's units by SDO: 0x6076, 0x6075, 0x6072, 0x608F and 0x6091."""
+        num, den = self.read(0x6091, 1, _U32), self.read(0x6091, 2, _U32)
+        inc, revs = self.read(0x608F, 1, _U32), self.read(0x608F, 2, _U32)
+        return DriveScaling(
+            rated_torque_nm=self.read(0x6076, 0, _U32) / 1000.0,
+            rated_current_a=self.read(0x6075, 0, _U32) / 1000.0,
+            max_torque_permille=self.read(0x6072, 0, _U16),
+            increments_per_rev=inc / revs,
+            gear_ratio=num / den,
+        )
+
     def _configure_profile(self) -> None:
         cfg = self.config
         for index, value in (
@@ -905,3 +943,8 @@ class EncoderClient(NodeClient):
     def read_position(self) -> int:
         """0x6004 by SDO (measuring units)."""
         return self.read(0x6004, 0, _U32)
+
+    def read_units(self) -> tuple[int, int]:
+        """``(resolution, range)`` by SDO: measuring units per revolution (0x6001) and the
+        total measuring range (0x6002), after which the position value wraps."""
+        return self.read(0x6001, 0, _U32), self.read(0x6002, 0, _U32)

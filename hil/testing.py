@@ -15,6 +15,7 @@ import threading
 import canopen
 from canopen.profiles.p402 import BaseNode402
 
+from drives.nmt import BOOTUP_STATE, NmtCommand
 from drives.objects import eds_path
 from hil.transport.bus import BusSpec, socketcan_interfaces, socketcan_support
 
@@ -45,8 +46,9 @@ def boot(node: canopen.RemoteNode, timeout: float = 2.0) -> None:
     """NMT reset communication of ``node``, then wait for its boot-up message (AssertionError if
     none comes within ``timeout`` s)."""
     booted = threading.Event()
-    node.nmt.add_heartbeat_callback(lambda state: booted.set() if state == 0 else None)
-    node.nmt.send_command(0x82)  # reset communication: canopen sees the boot-up message
+    node.nmt.add_heartbeat_callback(lambda state: booted.set() if state == BOOTUP_STATE else None)
+    # reset communication: canopen sees the boot-up message
+    node.nmt.send_command(NmtCommand.RESET_COMMUNICATION)
     assert booted.wait(timeout), f"node {node.id}: no boot-up message"
 
 

@@ -6,19 +6,27 @@ import importlib
 
 import numpy as np
 
-from hil.core.config import MECHANISMS, DriveModelConfig, PlantConfig
+from hil.core.config import DriveModelConfig, PlantConfig
 from hil.core.errors import ConfigError, ModelError
 from plant_emulator.drive import Drive, IdealTorqueDrive, ServoDrive
 from plant_emulator.mechanisms.base import FloatArray, Mechanism
 from plant_emulator.motor import ServoMotor
 from plant_emulator.plant import CoupledPlant
 
-__all__ = ["build_drive", "build_mechanism", "build_plant", "initial_state"]
+__all__ = ["MODELS", "build_drive", "build_mechanism", "build_plant", "initial_state"]
+
+#: ``plant.mechanism`` name (:data:`hil.core.config.MECHANISMS`) -> ``"module:Class"`` of its
+#: model, imported when a plant is built
+MODELS = {
+    "shaft": "plant_emulator.mechanisms.shaft:Shaft",
+    "gymnast": "plant_emulator.mechanisms.gymnast:Gymnast",
+    "excavator": "plant_emulator.mechanisms.excavator:Excavator",
+}
+
 
 def build_mechanism(cfg: PlantConfig) -> Mechanism:
-    """The mechanism a scenario names (:data:`hil.core.config.MECHANISMS`), its class imported
-    only now."""
-    module, _, cls = MECHANISMS[cfg.mechanism].model.partition(":")
+    """The mechanism a scenario names, its class imported only now."""
+    module, _, cls = MODELS[cfg.mechanism].partition(":")
     klass = getattr(importlib.import_module(module), cls)
     try:
         return klass(**cfg.mechanism_params)

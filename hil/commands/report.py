@@ -128,6 +128,7 @@ def _rebuild_bus_run(
 def _rebuild_offline(
     run_dir: Path, old: dict[str, Any], scenario_path: Path | None
 ) -> dict[str, Any]:
+    from hil.core.errors import ConfigError
     from hil.results.figures import figures
     from hil.results.offline_report import VariantRun, write_run
     from hil.results.references import LawReference
@@ -144,6 +145,12 @@ def _rebuild_offline(
             continue
         plant = build_plant(v.plant)  # the variant's model, built once, handed down
         law = LawReference.load(run_dir / reference_file(v.name))
+        if law is None:
+            raise ConfigError(
+                f"{run_dir / reference_file(v.name)}: missing or unreadable: nothing records "
+                f"what variant {v.name!r}'s law followed (a run directory written before "
+                "references were recorded with the run? run it again)"
+            )
         runs[v.name] = VariantRun(plant, tr, law)
         m, e = figures(v, tr, plant, law)
         metrics += m

@@ -17,12 +17,23 @@ import json
 import sys
 import threading
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from hil.commands._common import add_scenario_arguments, select_variant
+from hil.processes.supervisor import Child
+from hil.results.rundir import (
+    CONTROL,
+    FRAMES_LOG,
+    PROGRESS,
+    TRUTH,
+    process_log,
+    ready_file,
+    recording_file,
+)
 
-__all__ = ["register"]
+__all__ = ["RunPlan", "register"]
 
 
 def register(sub: Any, name: str, help_text: str) -> None:
@@ -58,14 +69,116 @@ def register(sub: Any, name: str, help_text: str) -> None:
     p.set_defaults(func=run)
 
 
+@dataclass
+class RunPlan:
+    """What to run: scenario, variant, mode, bus, overrides, run directory."""
+
+    scenario: Path
+    variant: str | None
+    mode: str
+    bus: str
+    out: Path
+    duration: float | None = None
+    rate: float | None = None
+    #: lockstep polling of the emulator and the controller, µs (None: their default)
+    poll_us: float | None = None
+    extra_control: list[str] = field(default_factory=list)
+    #: the run's rerun recording id (None: no recording); each child writes its own .rrd of it
+    recording_id: str | None = None
+    #: stream the recording live to the viewer at this URL as well
+    viewer_url: str | None = None
+
+    def recording_args(self, role: str) -> list[str]:
+        """``--rrd RUN_DIR/<role>.rrd --recording-id ID [--viewer URL]``, or nothing."""
+        if self.recording_id is None:
+            return []
+        args = ["--rrd", str(self.out / recording_file(role)), "--recording-id", self.recording_id]
+        return args + (["--viewer", self.viewer_url] if self.viewer_url else [])
+
+    def describe(self) -> dict[str, object]:
+        """What ``hil report`` needs to rebuild the report from the run directory (run.json)."""
+        return {
+            "scenario_path": str(Path(self.scenario).resolve()),
+            "scenario_path_given": str(self.scenario),
+            "variant": self.variant,
+            "mode": self.mode,
+            "bus": self.bus,
+            "duration_s": self.duration,
+            "rate_hz": self.rate,
+            "recording_id": self.recording_id,
+        }
+
+    def common(self) -> list[str]:
+        args = [str(self.scenario), "--bus", self.bus, "--mode", self.mode]
+        if self.variant:
+            args += ["--variant", self.variant]
+        if self.duration is not None:
+            args += ["--duration", repr(self.duration)]
+        if self.rate is not None:
+            args += ["--rate", repr(self.rate)]
+        if self.poll_us is not None:
+            args += ["--poll-us", repr(self.poll_us)]
+        return args
+
+    def children(self) -> tuple[Child, Child, Child]:
+        """The recorder, the emulator and the controller: ``hil record``, ``hil emulate`` and
+        ``hil control`` on the plan's bus, writing into the run directory (its names:
+        :mod:`hil.results.rundir`)."""
+        out = self.out
+        hil = [sys.executable, "-m", "hil"]
+        recorder = Child(
+            "recorder",
+            [
+                *hil,
+                "record",
+                *("--bus", self.bus, "--out", str(out / FRAMES_LOG)),
+                *("--ready-file", str(out / ready_file("recorder"))),
+            ],
+            out / process_log("recorder"),
+            nice=10,  # the recorder must not take the CPU from the emulator and the controller
+            ready_file=out / ready_file("recorder"),
+        )
+        emulator = Child(
+            "emulator",
+            [
+                *hil,
+                "emulate",
+                *self.common(),
+                *("--truth", str(out / TRUTH), "--ready-file", str(out / ready_file("emulator"))),
+                *self.recording_args("emulator"),
+            ],
+            out / process_log("emulator"),
+            ready_file=out / ready_file("emulator"),
+        )
+        controller = Child(
+            "controller",
+            [
+                *hil,
+                "control",
+                *self.common(),
+                *("--out", str(out / CONTROL), "--progress", str(out / PROGRESS)),
+                *self.recording_args("controller"),
+                *self.extra_control,
+            ],
+            out / process_log("controller"),
+        )
+        return recorder, emulator, controller
+
+
 def run(args: argparse.Namespace) -> int:
     import dataclasses
 
     from hil.core.config import default_scenario_path
     from hil.processes.offline import simulate
-    from hil.processes.supervisor import RunPlan, Supervisor
+    from hil.processes.supervisor import Supervisor
     from hil.results.report import build_report
-    from hil.results.rundir import OFFLINE_REFERENCE, OFFLINE_REPORT, OFFLINE_TRACE, write_json
+    from hil.results.rundir import (
+        OFFLINE_REFERENCE,
+        OFFLINE_REPORT,
+        OFFLINE_TRACE,
+        RUN_JSON,
+        write_json,
+    )
     from hil.results.summary import format_run_summary
     from hil.transport.bus import BusSpec, run_bus_spec
     from plant_emulator.build import build_plant
@@ -98,7 +211,7 @@ def run(args: argparse.Namespace) -> int:
         run.reference.save(out / OFFLINE_REFERENCE)
         if rid is not None:
             _record_offline(
-                out / "offline.rrd",
+                out / recording_file("offline"),
                 scenario.name,
                 variant,
                 run,
@@ -118,7 +231,13 @@ def run(args: argparse.Namespace) -> int:
         recording_id=rid,
         viewer_url=viewer_url,
     )
-    sup = Supervisor(plan, progress=not args.quiet and sys.stderr.isatty())
+    sup = Supervisor(
+        *plan.children(),
+        run_json=out / RUN_JSON,
+        described=plan.describe(),
+        progress_file=out / PROGRESS,
+        progress=not args.quiet and sys.stderr.isatty(),
+    )
     # the report's plotting modules load while the run goes (this process only watches it), so
     # that the report is out sooner after the run ends
     warm = threading.Thread(

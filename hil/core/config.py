@@ -35,7 +35,6 @@ __all__ = [
     "ControllerConfig",
     "DriveModelConfig",
     "EstimatorConfig",
-    "MechanismEntry",
     "MetricsConfig",
     "PlantConfig",
     "Scenario",
@@ -219,22 +218,10 @@ def _check_finite(v: Any, where: str, source: str) -> None:
 
 
 # -- the mechanisms a scenario may name -------------------------------------------------------
-@dataclass(frozen=True)
-class MechanismEntry:
-    """A mechanism a scenario may name: its model class (``"module:Class"``, imported only when
-    a plant is built, by :mod:`plant_emulator.build`) and its number of actuated coordinates
-    (what the ``[[plant.drives]]`` of a scenario are checked against at loading)."""
-
-    model: str
-    actuated: int
-
-
-#: ``plant.mechanism`` name -> its entry; the one list of the mechanisms the bench knows
-MECHANISMS: Mapping[str, MechanismEntry] = {
-    "shaft": MechanismEntry("plant_emulator.mechanisms.shaft:Shaft", 1),
-    "gymnast": MechanismEntry("plant_emulator.mechanisms.gymnast:Gymnast", 3),
-    "excavator": MechanismEntry("plant_emulator.mechanisms.excavator:Excavator", 3),
-}
+#: ``plant.mechanism`` name -> its number of actuated coordinates (what a scenario's
+#: ``[[plant.drives]]`` are checked against at loading); :mod:`plant_emulator.build` maps the same
+#: names to the model classes (a test keeps the two in step)
+MECHANISMS: Mapping[str, int] = {"shaft": 1, "gymnast": 3, "excavator": 3}
 
 
 # -- the configuration -----------------------------------------------------------------------
@@ -397,7 +384,7 @@ def _plant(t: _Table) -> PlantConfig:
     drives_raw = t.raw("drives", None)
     if drives_raw is not None and not isinstance(drives_raw, list):
         raise t.err("drives", "must be an array of tables ([[plant.drives]])")
-    n_act = MECHANISMS[mechanism].actuated
+    n_act = MECHANISMS[mechanism]
     if drives_raw is None:
         drives_raw = [{}] * n_act
     if len(drives_raw) != n_act:

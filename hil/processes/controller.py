@@ -59,7 +59,7 @@ from drives.cia402 import (
     is_fault,
     quick_stop_done,
 )
-from drives.client import DriveClient, EncoderClient, Feedback, Setpoint
+from drives.client import DriveClient, DriveScaling, EncoderClient, Feedback, Setpoint
 from drives.cob_ids import node_of_emcy
 from drives.nmt import ALL_NODES, NmtCommand, NmtState, heartbeat_message, nmt_message, sync_message
 from hil.core.config import Variant
@@ -78,7 +78,7 @@ from plant_emulator.build import build_plant
 from plant_emulator.mechanisms.base import FloatArray
 from plant_emulator.plant import CoupledPlant
 
-__all__ = ["ControllerProcess", "DriveScaling"]
+__all__ = ["ControllerProcess"]
 
 #: python-can buses whose receive timestamps are the host's wall clock (``time.time()``): on them
 #: a frame sent before a SYNC is told by its stamp
@@ -87,7 +87,6 @@ WALL_CLOCK_BUSES = frozenset({"LoopbackBus", "SocketcanBus", "VirtualBus"})
 log = logging.getLogger("hil.control")
 
 Mode = Literal["realtime", "lockstep"]
-_U8, _U16, _U32 = 0x0005, 0x0006, 0x0007
 #: the SYNC frame the master produces (one object, sent every cycle)
 SYNC = sync_message()
 #: CiA 402 states in which a drive's stop is over (with QUICK STOP ACTIVE at rest, see
@@ -97,25 +96,6 @@ _STOPPED = (
     Cia402State.FAULT,
     Cia402State.NOT_READY_TO_SWITCH_ON,
 )
-
-
-@dataclass(frozen=True)
-class DriveScaling:
-    """What the drive's own objects say about its units (read over SDO at start-up)."""
-
-    rated_torque_nm: float  # 0x6076, motor side
-    rated_current_a: float  # 0x6075
-    max_torque_permille: int  # 0x6072
-    increments_per_rev: float  # 0x608F: increments per motor revolution
-    gear_ratio: float  # 0x6091: motor revolutions per shaft revolution
-
-    @property
-    def joint_rad_per_increment(self) -> float:
-        return 2.0 * math.pi / (self.increments_per_rev * self.gear_ratio)
-
-    @property
-    def joint_nm_per_permille(self) -> float:
-        return self.gear_ratio * self.rated_torque_nm / 1000.0
 
 
 @dataclass
@@ -284,20 +264,8 @@ class ControllerProcess:
         self.network.connect()
         for c in [*self.drives, *self.encoders]:
             c.start_up()
-        for c in self.drives:
-            num, den = c.read(0x6091, 1, _U32), c.read(0x6091, 2, _U32)
-            inc, revs = c.read(0x608F, 1, _U32), c.read(0x608F, 2, _U32)
-            self.scaling.append(
-                DriveScaling(
-                    rated_torque_nm=c.read(0x6076, 0, _U32) / 1000.0,
-                    rated_current_a=c.read(0x6075, 0, _U32) / 1000.0,
-                    max_torque_permille=c.read(0x6072, 0, _U16),
-                    increments_per_rev=inc / revs,
-                    gear_ratio=num / den,
-                )
-            )
-        for e in self.encoders:
-            self.encoder_units.append((e.read(0x6001, 0, _U32), e.read(0x6002, 0, _U32)))
+        self.scaling = [c.read_scaling() for c in self.drives]
+        self.encoder_units = [e.read_units() for e in self.encoders]
         self._check_against_design()
         self.first = [c.enable() for c in self.drives]
 

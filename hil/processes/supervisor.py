@@ -2,11 +2,13 @@
 
 ``hil run`` starts three OS processes on one bus, each a ``hil`` sub-command whose command line
 names its role: ``hil record`` (every frame into ``frames.blf``), ``hil emulate`` (the plant) and
-``hil control`` (the controller). It waits for the recorder and the emulator to be on the bus
-before the controller starts, then watches all three: a child that exits early, or a controller
-that makes no progress for ``hang_s`` seconds, stops the run. The others are then shut down in
-order (controller, emulator, recorder: SIGTERM, then SIGKILL after a grace period) and the run
-directory still gets its frames log and a report naming the failure.
+``hil control`` (the controller); their command lines are ``hil run``'s
+(:class:`hil.commands.run.RunPlan`), this module knows no command. It waits for the recorder
+and the emulator to be on the bus before the controller starts, then watches all three: a child
+that exits early, or a controller that makes no progress for ``hang_s`` seconds, stops the run.
+The others are then shut down in order (controller, emulator, recorder: SIGTERM, then SIGKILL
+after a grace period) and the run directory still gets its frames log and a report naming the
+failure.
 """
 
 from __future__ import annotations
@@ -16,13 +18,13 @@ import signal
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
 
 from hil.core.errors import HilError
 
-__all__ = ["Child", "RunPlan", "Supervisor"]
+__all__ = ["Child", "Supervisor"]
 
 
 @dataclass
@@ -33,6 +35,8 @@ class Child:
     argv: list[str]
     log: Path
     nice: int = 0
+    #: the file the child writes once it is on the bus (None: nothing to wait for)
+    ready_file: Path | None = None
     proc: subprocess.Popen[bytes] | None = None
     _log_file: IO[bytes] | None = None
 
@@ -74,60 +78,20 @@ class Child:
         return "\n".join(text[-lines:])
 
 
-@dataclass
-class RunPlan:
-    """What to run: scenario, variant, mode, bus, overrides, run directory."""
-
-    scenario: Path
-    variant: str | None
-    mode: str
-    bus: str
-    out: Path
-    duration: float | None = None
-    rate: float | None = None
-    #: lockstep polling of the emulator and the controller, µs (None: their default)
-    poll_us: float | None = None
-    extra_control: list[str] = field(default_factory=list)
-    #: the run's rerun recording id (None: no recording); each child writes its own .rrd of it
-    recording_id: str | None = None
-    #: stream the recording live to the viewer at this URL as well
-    viewer_url: str | None = None
-
-    def recording_args(self, role: str) -> list[str]:
-        """``--rrd RUN_DIR/<role>.rrd --recording-id ID [--viewer URL]``, or nothing."""
-        if self.recording_id is None:
-            return []
-        args = ["--rrd", str(self.out / f"{role}.rrd"), "--recording-id", self.recording_id]
-        return args + (["--viewer", self.viewer_url] if self.viewer_url else [])
-
-    def describe(self) -> dict[str, object]:
-        """What ``hil report`` needs to rebuild the report from the run directory (run.json)."""
-        return {
-            "scenario_path": str(Path(self.scenario).resolve()),
-            "scenario_path_given": str(self.scenario),
-            "variant": self.variant,
-            "mode": self.mode,
-            "bus": self.bus,
-            "duration_s": self.duration,
-            "rate_hz": self.rate,
-            "recording_id": self.recording_id,
-        }
-
-    def common(self) -> list[str]:
-        args = [str(self.scenario), "--bus", self.bus, "--mode", self.mode]
-        if self.variant:
-            args += ["--variant", self.variant]
-        if self.duration is not None:
-            args += ["--duration", repr(self.duration)]
-        if self.rate is not None:
-            args += ["--rate", repr(self.rate)]
-        if self.poll_us is not None:
-            args += ["--poll-us", repr(self.poll_us)]
-        return args
-
-
 class Supervisor:
-    """Run the three processes of ``plan`` and watch them.
+    """Run the three processes of a bus run and watch them.
+
+    Parameters
+    ----------
+    recorder, emulator, controller : Child
+        The children, started in this order, each once the one before is ready (its
+        ``ready_file`` exists); their command lines are the caller's (``hil run`` starts ``hil``
+        sub-commands), the supervisor knows none.
+    run_json : Path
+        Written at the start with ``described`` and at the end with the outcome added, so the
+        run directory describes itself.
+    progress_file : Path
+        ``cycles_done cycles_planned``, written by the controller as it goes.
 
     Attributes after :meth:`run`: ``failure`` (None, or a sentence naming what failed) and
     ``exit_codes`` (role -> status).
@@ -135,77 +99,44 @@ class Supervisor:
 
     def __init__(
         self,
-        plan: RunPlan,
+        recorder: Child,
+        emulator: Child,
+        controller: Child,
         *,
+        run_json: Path,
+        described: dict[str, object],
+        progress_file: Path,
         hang_s: float = 2.0,
         ready_timeout_s: float = 30.0,
         progress: bool = False,
     ) -> None:
-        self.plan = plan
+        self.recorder, self.emulator, self.controller = recorder, emulator, controller
+        self.children = [recorder, emulator, controller]
+        self.run_json = run_json
+        self.described = dict(described)
+        self.progress_file = progress_file
         self.hang_s = hang_s
         self.ready_timeout_s = ready_timeout_s
         self.show_progress = progress
         self.shutdown_s = 15.0
         self.failure: str | None = None
         self.exit_codes: dict[str, int | None] = {}
-        out = plan.out
-        hil = [sys.executable, "-m", "hil"]
-        self.recorder = Child(
-            "recorder",
-            [
-                *hil,
-                "record",
-                "--bus",
-                plan.bus,
-                "--out",
-                str(out / "frames.blf"),
-                "--ready-file",
-                str(out / ".recorder.ready"),
-            ],
-            out / "recorder.log",
-            nice=10,  # the recorder must not take the CPU from the emulator and the controller
-        )
-        self.emulator = Child(
-            "emulator",
-            [
-                *hil,
-                "emulate",
-                *plan.common(),
-                "--truth",
-                str(out / "truth.npz"),
-                "--ready-file",
-                str(out / ".emulator.ready"),
-                *plan.recording_args("emulator"),
-            ],
-            out / "emulator.log",
-        )
-        self.controller = Child(
-            "controller",
-            [
-                *hil,
-                "control",
-                *plan.common(),
-                "--out",
-                str(out / "control.npz"),
-                "--progress",
-                str(out / ".progress"),
-                *plan.recording_args("controller"),
-                *plan.extra_control,
-            ],
-            out / "controller.log",
-        )
-        self.children = [self.recorder, self.emulator, self.controller]
+
+    def _flags(self) -> list[Path]:
+        """The files the children signal through, cleared before and after a run."""
+        ready = [c.ready_file for c in self.children if c.ready_file is not None]
+        return [*ready, self.progress_file, self.progress_file.with_suffix(".tmp")]
 
     def write_run_json(self, **extra: object) -> None:
-        """``run.json``: the plan (scenario, variant, overrides, recording id) and ``extra``
+        """``run.json``: what was run (scenario, variant, overrides, recording id) and ``extra``
         (the outcome, once known), so that the run directory describes itself."""
-        (self.plan.out / "run.json").write_text(
-            json.dumps({**self.plan.describe(), **extra}, indent=2) + "\n"
-        )
+        self.run_json.write_text(json.dumps({**self.described, **extra}, indent=2) + "\n")
 
-    def _wait_ready(self, child: Child, flag: Path) -> None:
+    def _wait_ready(self, child: Child) -> None:
+        if child.ready_file is None:
+            return
         deadline = time.monotonic() + self.ready_timeout_s
-        while not flag.exists():
+        while not child.ready_file.exists():
             if child.returncode is not None:
                 raise HilError(
                     f"{child.role} exited with status {child.returncode} before it was ready:\n"
@@ -219,22 +150,21 @@ class Supervisor:
 
     def _progress(self) -> tuple[int, int] | None:
         try:
-            done, planned = (self.plan.out / ".progress").read_text().split()
+            done, planned = self.progress_file.read_text().split()
             return int(done), int(planned)
         except (OSError, ValueError):
             return None
 
     def run(self) -> bool:
         """Run to the end or to the first failure; True when everything went well."""
-        self.plan.out.mkdir(parents=True, exist_ok=True)
         self.write_run_json()
-        for f in (".recorder.ready", ".emulator.ready", ".progress"):
-            (self.plan.out / f).unlink(missing_ok=True)
+        for f in self._flags():
+            f.unlink(missing_ok=True)
         try:
             self.recorder.start()
-            self._wait_ready(self.recorder, self.plan.out / ".recorder.ready")
+            self._wait_ready(self.recorder)
             self.emulator.start()
-            self._wait_ready(self.emulator, self.plan.out / ".emulator.ready")
+            self._wait_ready(self.emulator)
             self.controller.start()
             self._watch()
         except HilError as err:
@@ -287,8 +217,8 @@ class Supervisor:
             self.exit_codes[child.role] = code
         if self.show_progress:
             sys.stderr.write("\n")
-        for f in (".recorder.ready", ".emulator.ready", ".progress", ".progress.tmp"):
-            (self.plan.out / f).unlink(missing_ok=True)
+        for f in self._flags():
+            f.unlink(missing_ok=True)
 
 
 def _bar(done: int, planned: int) -> None:

@@ -65,22 +65,25 @@ def figures(
 
     ``plant`` is the variant's plant model (its mechanism, drives and encoders), ``law`` what
     the law followed during the run (:class:`~hil.results.references.LawReference`, recorded
-    with it; None where the run recorded none: the figures then have no reference to measure
-    against).
+    with it). Without it (None, or a record shorter than the trace) there is nothing to measure
+    against: only the estimator records are returned, and the caller says why.
     """
     mech = plant.mechanism
     metrics: list[dict[str, Any]] = []
     base = {"variant": v.name, **v.labels}
-    name = law.name if law is not None else "unknown"
-    if law is not None and len(law.t) != len(tr.t):
+    if law is not None and len(law.t) > len(tr.t):
         law = law.rows(slice(0, len(tr.t)))
+    if law is None or len(law.t) < len(tr.t):
+        # nothing to measure against: a run without a record of what its law followed gets its
+        # estimator figures only (the caller says why)
+        return [], _estimator_figures(v, tr, plant)
+    name = law.name
     if v.metrics.kind == "step":
-        joints = law.controlled(mech.actuated) if law is not None else list(mech.actuated)
+        joints = law.controlled(mech.actuated)
         names = v.metrics.joints or tuple(mech.joint_names[j] for j in joints)
-        final = law.final if law is not None else None
+        final = law.final
         r = final if final is not None else np.zeros(len(joints))
-        initial = law.initial if law is not None else None
-        r0 = initial if initial is not None else tr.q_meas[0, joints]
+        r0 = law.initial if law.initial is not None else tr.q_meas[0, joints]
         for joint in names:
             j = mech.joint_names.index(joint)
             k = list(joints).index(j)
@@ -103,13 +106,13 @@ def figures(
                 }
             )
     elif v.metrics.kind == "balance":
-        q_eq = law.q_eq if law is not None and law.q_eq is not None else mech.home
+        q_eq = law.q_eq if law.q_eq is not None else mech.home
         err = wrap_angle(tr.q_meas - q_eq)
         fig = balance_figures(
             tr.t, err, tr.v_kf, tr.tau_cmd, v.metrics.angle_tol, v.metrics.speed_tol
         )
         drives = "ideal" if not plant.servo else "servo"
-        gain = (law.gain_name if law is not None else None) or "design"
+        gain = law.gain_name or "design"
         metrics.append(
             {
                 "kind": "balance",
@@ -120,7 +123,7 @@ def figures(
             }
         )
     elif v.metrics.kind == "tracking":
-        if law is None or law.tip_pose is None or not hasattr(mech, "tip_pose"):
+        if law.tip_pose is None or not hasattr(mech, "tip_pose"):
             raise ConfigError(
                 f"variant {v.name!r}: metrics.kind = 'tracking' needs a mechanism with a tool tip "
                 "and a controller following a tip path (reference.kind = 'tip_path')"
@@ -134,19 +137,23 @@ def figures(
                 **tip_tracking(mech, law.tip_pose, tr.q_meas),
             }
         )
+    return metrics, _estimator_figures(v, tr, plant)
+
+
+def _estimator_figures(v: Variant, tr: Trace, plant: CoupledPlant) -> list[dict[str, Any]]:
+    """Per joint: the encoder's step (rad) and the RMS errors (rad/s) of the Kalman and the
+    finite-difference velocities against the true velocity."""
     res, _, _ = scalings(plant, v.plant.passive_encoder_cpr)
-    est = []
-    for j, name in enumerate(mech.joint_names):
-        est.append(
-            {
-                "variant": v.name,
-                "joint": name,
-                "resolution_rad": float(res[j]),
-                "kalman_rms_rad_s": rms(tr.v_kf[:, j] - tr.qd_true[:, j]),
-                "finite_difference_rms_rad_s": rms(tr.v_fd[:, j] - tr.qd_true[:, j]),
-            }
-        )
-    return metrics, est
+    return [
+        {
+            "variant": v.name,
+            "joint": name,
+            "resolution_rad": float(res[j]),
+            "kalman_rms_rad_s": rms(tr.v_kf[:, j] - tr.qd_true[:, j]),
+            "finite_difference_rms_rad_s": rms(tr.v_fd[:, j] - tr.qd_true[:, j]),
+        }
+        for j, name in enumerate(plant.mechanism.joint_names)
+    ]
 
 
 def rms(err: FloatArray) -> float | None:

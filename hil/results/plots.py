@@ -603,7 +603,10 @@ def variants_plot(
     v0 = steps[0]
     mech = plants[v0.name].mechanism
     tr0 = traces[v0.name]
-    levels = laws[v0.name].step_levels(tr0.q_meas)
+    law0 = laws.get(v0.name)
+    if law0 is None:
+        return None
+    levels = law0.step_levels(tr0.q_meas)
     if not levels:
         return None
     colours = colormaps["tab10"]

@@ -53,11 +53,10 @@ class LawReference:
     gain_name : str or None
         A regulator's gain label (``paper``, ``coupled_lqr``), where the law has one.
     joints : tuple of int, or None
-        The coordinates a tracking law controls (None: the law does not say; the actuated ones).
+        The coordinates a tracking law controls (its ``joints``, else the actuated ones); None
+        for a law without a reference.
     reference : ndarray, shape (m, len(joints)), or None
-        ``r(t)`` of a tracking law (rad).
-    final : ndarray, shape (len(joints),), or None
-        ``r`` at the last cycle time, evaluated as the law evaluates it (rad).
+        ``r(t)`` of a tracking law (rad); its last row is where a step ends (:attr:`final`).
     initial : ndarray, shape (len(joints),), or None
         A step reference's initial value (rad); None for other references (a step figure then
         starts from the first measured position).
@@ -74,7 +73,6 @@ class LawReference:
     gain_name: str | None = None
     joints: tuple[int, ...] | None = None
     reference: FloatArray | None = None
-    final: FloatArray | None = None
     initial: FloatArray | None = None
     q_eq: FloatArray | None = None
     tip_pose: FloatArray | None = None
@@ -85,15 +83,15 @@ class LawReference:
         """Sample what ``law`` follows at the times ``t`` (s) (``tip_path``: with the whole
         path of a tip-path reference, for its drawing)."""
         t = np.asarray(t, dtype=float)
-        joints = getattr(law, "joints", None)
         out: dict[str, Any] = {
             "t": t,
             "name": law.name,
-            "gain_name": getattr(law, "gain_name", None),
-            "joints": None if joints is None else tuple(int(j) for j in joints),
+            "gain_name": getattr(law, "gain_name", None),  # a label some regulators give
         }
         if isinstance(law, Tracking) and callable(law.reference):
             ref = law.reference
+            joints = law.plant.actuated if law.joints is None else law.joints
+            out["joints"] = tuple(int(j) for j in joints)
             series = getattr(ref, "series", None)
             if not len(t):
                 out["reference"] = np.zeros((0, len(np.atleast_1d(ref(0.0)))))
@@ -101,8 +99,6 @@ class LawReference:
                 out["reference"] = np.asarray(series(t), dtype=float)
             else:  # a plain callable r(t): one sample at a time
                 out["reference"] = np.array([np.asarray(ref(float(tk)), dtype=float) for tk in t])
-            if len(t):
-                out["final"] = np.atleast_1d(np.asarray(ref(float(t[-1])), dtype=float))
             if isinstance(ref, StepReference):
                 k = out["reference"].shape[1]
                 out["initial"] = np.array(np.broadcast_to(np.asarray(ref.initial, float), (k,)))
@@ -117,6 +113,14 @@ class LawReference:
         return cls(**out)
 
     # -- what the figures, plots and recordings ask ------------------------------------------
+    @property
+    def final(self) -> FloatArray | None:
+        """``r`` at the last cycle (rad), where a step ends; None without a reference or cycles
+        (``series(t)`` gives exactly what ``r(t)`` gives per sample: the tests hold them equal)."""
+        if self.reference is None or not len(self.reference):
+            return None
+        return np.asarray(self.reference[-1])
+
     def controlled(self, default: Sequence[int]) -> list[int]:
         """The coordinates the law controls: its ``joints``, else ``default``."""
         return list(self.joints) if self.joints is not None else list(default)

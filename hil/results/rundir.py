@@ -42,6 +42,7 @@ __all__ = [
     "OFFLINE_REPORT",
     "OFFLINE_TRACE",
     "PLOTS_DIR",
+    "PROGRESS",
     "REPORT_JSON",
     "REPORT_MD",
     "RUN_JSON",
@@ -52,6 +53,9 @@ __all__ = [
     "load_json",
     "load_npz",
     "load_trace",
+    "process_log",
+    "ready_file",
+    "recording_file",
     "reference_file",
     "reference_path",
     "summary_path",
@@ -77,6 +81,25 @@ REPORT_JSON = "report.json"
 REPORT_MD = "report.md"
 BUS_LOAD_PER_CYCLE = "bus_load_per_cycle.npy"
 PLOTS_DIR = "plots"
+
+
+#: the controller's progress (``cycles_done cycles_planned``), for the supervisor
+PROGRESS = ".progress"
+
+
+def ready_file(role: str) -> str:
+    """The flag a child process (``recorder``, ``emulator``) writes once it is on the bus."""
+    return f".{role}.ready"
+
+
+def process_log(role: str) -> str:
+    """The log (stdout and stderr) of a child process."""
+    return f"{role}.log"
+
+
+def recording_file(role: str) -> str:
+    """The rerun recording one process writes (``emulator``, ``controller``, ``offline``)."""
+    return f"{role}.rrd"
 
 
 def trace_file(variant: str) -> str:

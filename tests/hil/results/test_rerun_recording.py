@@ -23,9 +23,10 @@ import pyarrow as pa
 import pytest
 from rerun.chunk import RrdReader
 
+from hil.commands.run import RunPlan
 from hil.core.config import load_scenario
 from hil.processes.offline import run_variant
-from hil.processes.supervisor import RunPlan, Supervisor
+from hil.processes.supervisor import Supervisor
 from hil.results.drawing import drawing
 from hil.results.rerun_recording import (
     CYCLE,
@@ -315,13 +316,21 @@ def test_the_plan_passes_the_recording_to_both_children(tmp_path: Path) -> None:
     plan = RunPlan(SCENARIOS / "motor_step.toml", "fuzzy_pid", "lockstep", "loopback:t", tmp_path)
     assert plan.recording_args("emulator") == []  # --no-recording: nothing to pass
     plan = dataclasses.replace(plan, recording_id=rid, viewer_url="rerun+http://127.0.0.1:1/proxy")
-    sup = Supervisor(plan)
-    for child, role in ((sup.emulator, "emulator"), (sup.controller, "controller")):
+    recorder, emulator, controller = plan.children()
+    for child, role in ((emulator, "emulator"), (controller, "controller")):
         argv = child.argv
         assert argv[argv.index("--rrd") + 1] == str(tmp_path / f"{role}.rrd")
         assert argv[argv.index("--recording-id") + 1] == rid
         assert argv[argv.index("--viewer") + 1] == "rerun+http://127.0.0.1:1/proxy"
-    assert "--rrd" not in sup.recorder.argv
+    assert "--rrd" not in recorder.argv
+    sup = Supervisor(
+        recorder,
+        emulator,
+        controller,
+        run_json=tmp_path / "run.json",
+        described=plan.describe(),
+        progress_file=tmp_path / ".progress",
+    )
     sup.write_run_json(failure=None)
     described = json.loads((tmp_path / "run.json").read_text())
     assert described["recording_id"] == rid
