@@ -29,6 +29,7 @@ from typing import Any
 import can
 import numpy as np
 
+from drives import cob_ids
 from hil.transport.bus import BusSpec, bus_kernel_drops, open_bus, run_bus_spec
 from hil.transport.bus_timing import Frame, frame_bits, frame_duration, frame_length, max_frame_rate
 
@@ -113,7 +114,7 @@ def one_way(spec: BusSpec, n: int, spacing: float) -> np.ndarray:
                 time.sleep(left)
             bus.send(
                 can.Message(
-                    arbitration_id=0x181,
+                    arbitration_id=cob_ids.tpdo(1),
                     is_extended_id=False,
                     data=time.monotonic_ns().to_bytes(8, "big"),
                 )
@@ -127,7 +128,7 @@ def round_trip(spec: BusSpec, n: int) -> np.ndarray:
     child = Child("echo", spec)
     times: list[float] = []
     with open_bus(spec) as bus:
-        msg = can.Message(arbitration_id=0x201, is_extended_id=False, data=bytes(8))
+        msg = can.Message(arbitration_id=cob_ids.rpdo(1), is_extended_id=False, data=bytes(8))
         for _ in range(n):
             t0 = time.monotonic_ns()
             bus.send(msg)
@@ -154,7 +155,7 @@ def offered_rate(bus: can.BusABC, rate: float | None, seconds: float) -> int:
         while sent < due:
             bus.send(
                 can.Message(
-                    arbitration_id=0x181,
+                    arbitration_id=cob_ids.tpdo(1),
                     is_extended_id=False,
                     data=sent.to_bytes(4, "big") + bytes(4),
                 )
@@ -207,8 +208,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.child:
         return _child(args.child, spec)
 
-    pdo = Frame(0x181, bytes(8))
-    sync = Frame(0x080)
+    pdo = Frame(cob_ids.tpdo(1), bytes(8))
+    sync = Frame(cob_ids.SYNC)
     worst_len = frame_length(pdo, worst_case=True)
     unstuffed_bits = worst_len.total_bits - worst_len.stuff_bits
     best = MBIT / unstuffed_bits

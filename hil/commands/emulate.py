@@ -17,7 +17,7 @@ from typing import Any
 
 from hil.commands._common import add_recording_arguments, add_scenario_arguments, start_child
 from hil.core.errors import ConfigError
-from hil.results.rundir import write_json_atomic
+from hil.results.rundir import sidecar_path, write_json_atomic
 
 __all__ = ["register"]
 
@@ -118,7 +118,7 @@ def run(args: argparse.Namespace) -> int:
             )
             if args.truth:
                 emu.write_truth(args.truth)
-                Path(str(args.truth) + ".json").write_text(
+                sidecar_path(args.truth).write_text(
                     json.dumps(
                         {
                             "cycles": emu.sync_count,

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.processes.frames_recorder import record
-from hil.results.frames_log import sidecar_path
+from hil.results.rundir import sidecar_path
 from hil.transport.bus import BusSpec, default_bus_spec
 
 __all__ = ["register", "run"]

@@ -19,6 +19,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from hil.results.rundir import REPORT_JSON, RUN_JSON
+
 __all__ = ["rebuild", "register"]
 
 
@@ -63,10 +65,10 @@ def rebuild(run_dir: Path, *, scenario_path: Path | None = None) -> dict[str, An
 
     if not run_dir.is_dir():
         raise ConfigError(f"{run_dir}: no such run directory")
-    described = _read_json(run_dir / "run.json")
+    described = _read_json(run_dir / RUN_JSON)
     if described is not None:
         return _rebuild_bus_run(run_dir, described, scenario_path)
-    old = _read_json(run_dir / "report.json")
+    old = _read_json(run_dir / REPORT_JSON)
     if old is not None and old.get("mode") == "offline":
         return _rebuild_offline(run_dir, old, scenario_path)
     raise ConfigError(
@@ -97,7 +99,7 @@ def _rebuild_bus_run(
     given = described.get("scenario_path_given")
     if given and path and Path(given).exists() and Path(given).resolve() == Path(path):
         path = given  # as the run named it: the rebuilt report.json says the same
-    scenario = _scenario(path, scenario_path, run_dir / "run.json")
+    scenario = _scenario(path, scenario_path, run_dir / RUN_JSON)
     names = [v.name for v in scenario.variants]
     if described.get("variant") not in names:
         raise ConfigError(
@@ -135,7 +137,7 @@ def _rebuild_offline(
     from hil.results.rundir import SCHEMA_VERSION, load_trace, reference_file, trace_file
     from plant_emulator.build import build_plant
 
-    scenario = _scenario(old.get("scenario_path"), scenario_path, run_dir / "report.json")
+    scenario = _scenario(old.get("scenario_path"), scenario_path, run_dir / REPORT_JSON)
     metrics: list[dict[str, Any]] = []
     estimator: list[dict[str, Any]] = []
     runs = {}

@@ -44,8 +44,8 @@ from typing import Any
 import can
 
 from hil.core.errors import BusError, ConfigError
-from hil.results.frames_log import LOG_SUFFIXES, RecorderSummary, open_writer, sidecar_path
-from hil.results.rundir import write_json_atomic
+from hil.results.frames_log import LOG_SUFFIXES, RecorderSummary, open_writer
+from hil.results.rundir import sidecar_path, write_json_atomic
 from hil.transport.bus import BusSpec, bus_kernel_drops, open_bus
 from hil.transport.loopback import LoopbackBus
 

@@ -29,7 +29,6 @@ __all__ = [
     "RecorderSummary",
     "frames_summary",
     "open_writer",
-    "sidecar_path",
 ]
 
 #: Log formats the recorder writes (python-can writers that can be flushed as they go).
@@ -111,12 +110,6 @@ class RecorderSummary:
         if self.sequence_gaps is not None:
             text += f"; sequence gaps {self.sequence_gaps}"
         return text + ("" if self.lost == 0 else f"; {self.lost} frames NOT in this log")
-
-
-def sidecar_path(log: Path | str) -> Path:
-    """The summary JSON written beside ``log`` (``frames.blf`` -> ``frames.blf.json``)."""
-    log = Path(log)
-    return log.with_name(log.name + ".json")
 
 
 class FlushingBLFWriter(can.BLFWriter):

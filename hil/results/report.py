@@ -22,7 +22,7 @@ import numpy as np
 from hil.core.config import Scenario, Variant
 from hil.core.spec import verdicts
 from hil.results.figures import figures
-from hil.results.frames_log import frames_summary, sidecar_path
+from hil.results.frames_log import frames_summary
 from hil.results.references import LawReference
 from hil.results.rundir import (
     BUS_LOAD_PER_CYCLE,
@@ -40,6 +40,7 @@ from hil.results.rundir import (
     load_npz,
     load_trace,
     reference_path,
+    sidecar_path,
     summary_path,
     write_json,
 )

@@ -5,8 +5,8 @@ A bus run (``hil run``) writes:
 =========================== ===================================================================
 ``run.json``                what was run (scenario, variant, mode, bus, overrides)
 ``control.npz``, ``.json``  the controller's per-cycle records and its summary
-``truth.npz``, ``.json``    the emulator's true states and its per-cycle bus load
-``frames.blf``, ``.json``   every frame on the bus, and the recorder's summary
+``truth.npz``, ``.npz.json`` the emulator's true states and its per-cycle bus load
+``frames.blf``, ``.blf.json`` every frame on the bus, and the recorder's summary
 ``control_reference.npz``   what the law followed (the controller's, beside its records)
 ``offline.json``            the same variant run offline (report); ``offline_trace.npz``,
                             ``offline_reference.npz``
@@ -58,6 +58,7 @@ __all__ = [
     "recording_file",
     "reference_file",
     "reference_path",
+    "sidecar_path",
     "summary_path",
     "trace_file",
     "write_json",
@@ -69,7 +70,7 @@ SCHEMA_VERSION = 1
 RUN_JSON = "run.json"
 #: the controller's records (``.npz``; its summary is the ``.json`` beside it)
 CONTROL = "control.npz"
-#: the emulator's true states (``.npz``; its bus load is the ``.json`` beside it)
+#: the emulator's true states (``.npz``; its bus load is its :func:`sidecar_path`)
 TRUTH = "truth.npz"
 FRAMES_LOG = "frames.blf"
 #: the same variant run offline, in a bus run's directory (written by ``hil run``): its report,
@@ -116,6 +117,13 @@ def reference_path(records: Path) -> Path:
     """What the law followed (a :class:`~hil.results.references.LawReference`), written by the
     controller process beside its records (``control.npz`` -> ``control_reference.npz``)."""
     return records.with_name(f"{records.stem}_reference.npz")
+
+
+def sidecar_path(path: Path | str) -> Path:
+    """The JSON written beside a file about it (``frames.blf`` -> ``frames.blf.json``, the
+    recorder's summary; ``truth.npz`` -> ``truth.npz.json``, the emulator's bus load)."""
+    path = Path(path)
+    return path.with_name(path.name + ".json")
 
 
 def summary_path(records: Path) -> Path:

@@ -16,7 +16,8 @@ import pytest
 
 from hil.core.errors import ConfigError
 from hil.processes.frames_recorder import record
-from hil.results.frames_log import RecorderSummary, sidecar_path
+from hil.results.frames_log import RecorderSummary
+from hil.results.rundir import sidecar_path
 from hil.transport.bus import BusSpec, open_bus, run_bus_spec
 from hil.transport.loopback import LoopbackBus
 
