@@ -19,7 +19,14 @@ from drives.nmt import BOOTUP_STATE, NmtCommand
 from drives.objects import eds_path
 from hil.transport.bus import BusSpec, socketcan_interfaces, socketcan_support
 
-__all__ = ["CYCLIC_MODES", "base_node_402", "boot", "remote_node", "socketcan_spec"]
+__all__ = [
+    "CYCLIC_MODES",
+    "assert_sdo_abort",
+    "base_node_402",
+    "boot",
+    "remote_node",
+    "socketcan_spec",
+]
 
 #: canopen's names of the cyclic synchronous modes, each one after the other and back to torque
 CYCLIC_MODES = (
@@ -71,3 +78,21 @@ def base_node_402(network: canopen.Network, node_id: int) -> BaseNode402:
     node.setup_402_state_machine(read_pdos=True)
     node.nmt.state = "OPERATIONAL"
     return node
+
+
+def assert_sdo_abort(
+    node: canopen.RemoteNode, index: int, subindex: int, data: bytes | None, code: int
+) -> None:
+    """An SDO upload of ``index``/``subindex`` (``data`` None) or a download of ``data`` is
+    aborted by the node with the abort ``code`` (AssertionError otherwise)."""
+    import pytest
+
+    def access() -> None:
+        if data is None:
+            node.sdo.upload(index, subindex)
+        else:
+            node.sdo.download(index, subindex, data)
+
+    with pytest.raises(canopen.SdoAbortedError) as caught:
+        access()
+    assert caught.value.code == code, f"abort 0x{caught.value.code:08X}, expected 0x{code:08X}"

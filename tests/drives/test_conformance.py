@@ -16,7 +16,7 @@ import pytest
 
 from drives.device import Cia402Drive, Cia406Encoder
 from drives.process_image import Actuals, EncoderActuals
-from hil.testing import CYCLIC_MODES, base_node_402, remote_node
+from hil.testing import CYCLIC_MODES, assert_sdo_abort, base_node_402, remote_node
 
 DRIVE = 5
 ENCODER = 9
@@ -83,16 +83,7 @@ def test_aborts_seen_by_canopen(
     network, served, index: int, sub: int, data: bytes | None, code: int
 ) -> None:
     node = remote_node(network, DRIVE)
-
-    def access() -> None:
-        if data is None:
-            node.sdo.upload(index, sub)
-        else:
-            node.sdo.download(index, sub, data)
-
-    with pytest.raises(canopen.SdoAbortedError) as caught:
-        access()
-    assert caught.value.code == code
+    assert_sdo_abort(node, index, sub, data, code)
 
 
 def test_pdo_configuration_and_one_cycle_latch(network, served) -> None:

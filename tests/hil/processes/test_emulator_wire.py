@@ -23,7 +23,7 @@ from drives.objects import eds_path
 from drives.trace import sdo_upload
 from hil.core.config import load_scenario
 from hil.processes.emulator import ENCODER_RANGE_REVS
-from hil.testing import CYCLIC_MODES, base_node_402, remote_node
+from hil.testing import CYCLIC_MODES, assert_sdo_abort, base_node_402, remote_node
 from plant_emulator.build import build_mechanism
 
 from .conftest import (
@@ -160,16 +160,7 @@ def test_aborts_seen_by_canopen(
 ) -> None:
     node = canopen.RemoteNode(node_id, str(eds_path("encoder" if node_id == ENCODER else "drive")))
     master.add_node(node)
-
-    def access() -> None:
-        if data is None:
-            node.sdo.upload(index, sub)
-        else:
-            node.sdo.download(index, sub, data)
-
-    with pytest.raises(canopen.SdoAbortedError) as caught:
-        access()
-    assert caught.value.code == code
+    assert_sdo_abort(node, index, sub, data, code)
 
 
 def test_pdo_configuration_and_one_cycle_latch(master: canopen.Network) -> None:
