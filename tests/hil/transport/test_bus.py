@@ -6,15 +6,12 @@ it exists) with peers in their own processes (``bus_peer.py``).
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
 import threading
 import time
 from collections.abc import Iterator
-from pathlib import Path
-from types import ModuleType
 from typing import Any
 
 import can
@@ -35,18 +32,7 @@ from hil.transport.bus import (
     socketcan_support,
 )
 
-
-def _load_peer() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("hil_tests_bus_peer", HERE / "bus_peer.py")
-    assert spec is not None
-    assert spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-HERE = Path(__file__).resolve().parent
-peer: Any = _load_peer()
+from .conftest import peer
 
 
 @pytest.fixture(

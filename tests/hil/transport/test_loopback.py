@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import signal
 import socket
@@ -10,8 +9,6 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from types import ModuleType
-from typing import Any
 
 import can
 import pytest
@@ -24,19 +21,7 @@ from hil.transport.loopback import (
     open_loopback_socket,
 )
 
-HERE = Path(__file__).resolve().parent
-
-
-def _load_peer() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("hil_tests_bus_peer", HERE / "bus_peer.py")
-    assert spec is not None
-    assert spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-peer: Any = _load_peer()
+from .conftest import peer
 
 
 def fresh_channel() -> str:

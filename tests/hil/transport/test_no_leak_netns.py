@@ -10,7 +10,6 @@ IPv6 is off in both namespaces so that no neighbour discovery chatter moves the 
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import shutil
 import subprocess
@@ -18,27 +17,12 @@ import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
-from pathlib import Path
-from types import ModuleType
-from typing import Any
 
 import pytest
 
 from hil.transport.bus import BusSpec, run_bus_spec
 
-HERE = Path(__file__).resolve().parent
-
-
-def _load_peer() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("hil_tests_bus_peer", HERE / "bus_peer.py")
-    assert spec is not None
-    assert spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-peer: Any = _load_peer()
+from .conftest import peer
 
 
 def ip(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
