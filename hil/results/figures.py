@@ -71,9 +71,8 @@ def figures(
     mech = plant.mechanism
     metrics: list[dict[str, Any]] = []
     base = {"variant": v.name, **v.labels}
-    if law is not None and len(law.t) > len(tr.t):
-        law = law.rows(slice(0, len(tr.t)))
-    if law is None or len(law.t) < len(tr.t):
+    law = law.for_cycles(len(tr.t)) if law is not None else None
+    if law is None:
         # nothing to measure against: a run without a record of what its law followed gets its
         # estimator figures only (the caller says why)
         return [], _estimator_figures(v, tr, plant)

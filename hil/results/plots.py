@@ -453,8 +453,7 @@ def run_plots(
     plots: list[Plot] = []
     if len(t) < 2:
         return plots
-    if law is not None and len(law.t) != len(t):
-        law = law.rows(slice(0, len(t)))
+    law = law.for_cycles(len(t)) if law is not None else None
     ref = law.series(mech.n, tr.q_meas) if law is not None else None
 
     def target(name: str, caption: str) -> tuple[Path, str]:

@@ -163,6 +163,13 @@ class LawReference:
             StepLevels(j, float(initial[k]), float(self.final[k])) for k, j in enumerate(joints)
         ]
 
+    def for_cycles(self, m: int) -> LawReference | None:
+        """The record of a run's first ``m`` cycles (a trace of ``m`` rows), or None where it
+        holds fewer: then it cannot say what the law followed at every row."""
+        if len(self.t) < m:
+            return None
+        return self if len(self.t) == m else self.rows(slice(0, m))
+
     def rows(self, index: Any) -> LawReference:
         """The record at some of its cycles (``index`` into ``t``: a slice or an index array)."""
         out = {f.name: getattr(self, f.name) for f in fields(self)}
