@@ -1,6 +1,15 @@
-"""Issue-6 targets, measured by real ``hil run`` processes on the loopback bus. Prints figures.
+"""Speed targets (issues 6 and 17), measured by real ``hil run`` processes on the loopback bus.
+Prints figures.
 
-    python benchmarks/bench_run.py [--quick]
+    python benchmarks/bench_run.py [--quick] [--sections 0,1,2,3,4] [--memory]
+
+0. end to end (issue 17): ``hil run scenarios/gymnast_case1.toml --duration 10`` with the default
+   outputs (the offline run, the plots, frames.blf, the .rrd files), command to exit (target
+   <= 8 s, aim 5), and the report's ``phases_s`` (where that time went); the lockstep loop's
+   factor for that run and for its servo_coupled variant (target >= 4x real time, aim 8x), and
+   for the motor step ``--duration 5`` (target >= 6x); the recorder's lost frames.
+   ``--memory``: a 600 s lockstep gymnast run, the largest peak resident set of its processes
+   (target < 1 GiB; ``getrusage(RUSAGE_CHILDREN)``: the largest descendant waited for);
 
 1. lockstep speed: the gymnast (Case 1, coupled LQR) at 1 kHz, control-loop time against
    simulated time (the factor; target >= 2, aim 5), with the default lockstep polling and with
@@ -23,6 +32,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -55,6 +65,72 @@ def run(scenario: str, out: Path, *args: str) -> dict[str, Any]:
     return json.loads(proc.stdout)
 
 
+def timed(scenario: str, out: Path, *args: str) -> tuple[dict[str, Any], float]:
+    """``hil run`` with the default outputs; its report and the command's wall time (s)."""
+    t0 = time.perf_counter()
+    proc = subprocess.run(
+        [
+            *(sys.executable, "-m", "hil", "run", str(SCENARIOS / scenario)),
+            *("--out", str(out), "--json", "--quiet", *args),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=1800,
+    )
+    took = time.perf_counter() - t0
+    if not proc.stdout.strip():
+        raise SystemExit(f"hil run {scenario} {' '.join(args)}: no report\n{proc.stderr}")
+    return json.loads(proc.stdout), took
+
+
+def _median(values: list[float]) -> str:
+    return f"{statistics.median(values):.2f} (runs: {', '.join(f'{v:.2f}' for v in values)})"
+
+
+def end_to_end(tmp: Path, repeats: int, memory: bool) -> None:
+    print("0. end to end, gymnast Case 1 --duration 10, default outputs (command to exit)")
+    walls: list[float] = []
+    phases: dict[str, list[float]] = {}
+    loops: dict[str, list[float]] = {"gymnast_case1": [], "servo_coupled": [], "motor_step": []}
+    lost = 0
+    for i in range(repeats):  # the three side by side, run by run
+        r, took = timed("gymnast_case1.toml", tmp / f"e2e{i}", "--duration", "10")
+        walls.append(took)
+        for k, v in r.get("phases_s", {}).items():
+            phases.setdefault(k, []).append(v)
+        loops["gymnast_case1"].append(r["realtime_factor"])
+        lost += int((r.get("recorder") or {}).get("kernel_drops") or 0)
+        r, _ = timed(
+            "gymnast_case1.toml",
+            tmp / f"e2e_sc{i}",
+            "--variant",
+            "servo_coupled",
+            "--duration",
+            "10",
+        )
+        loops["servo_coupled"].append(r["realtime_factor"])
+        r, _ = timed("motor_step.toml", tmp / f"e2e_motor{i}", "--duration", "5")
+        loops["motor_step"].append(r["realtime_factor"])
+        lost += int((r.get("recorder") or {}).get("kernel_drops") or 0)
+    print(f"   hil run, command to exit: median {_median(walls)} s  (target <= 8, aim 5)")
+    for k, v in phases.items():
+        print(f"     {k:14s} {_median(v)} s")
+    targets = {"gymnast_case1": 4.0, "servo_coupled": 4.0, "motor_step": 6.0}
+    for k, v in loops.items():
+        print(f"   loop factor {k:14s} median {_median(v)} x real time  (target >= {targets[k]:g})")
+    print(f"   frames the recorder's socket dropped, all runs: {lost}")
+    if memory:
+        import resource
+
+        r, took = timed("gymnast_case1.toml", tmp / "memory", "--duration", "600", "--no-offline")
+        peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024  # KiB -> MiB
+        print(
+            f"   600 s lockstep gymnast ({took:.0f} s, {r['outcome']}): largest peak resident set "
+            f"of a process {peak:.0f} MiB  (target < 1024)"
+        )
+
+
 def frames(path: Path) -> dict[int, list[bytes]]:
     """Each COB-ID's sequence of data: what one sender sent, in its order (the interleaving of
     two senders in the recorder's log is not part of a run's result)."""
@@ -68,10 +144,27 @@ def frames(path: Path) -> dict[int, list[bytes]]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--quick", action="store_true", help="shorter runs, one repeat")
+    ap.add_argument("--sections", default="0,1,2,3,4", help="which sections (default: all)")
+    ap.add_argument("--memory", action="store_true", help="section 0: the 600 s memory run too")
     args = ap.parse_args()
     repeats = 1 if args.quick else 3
+    sections = {int(x) for x in args.sections.split(",")}
     tmp = Path(tempfile.mkdtemp(prefix="bench_run_"))
+    if 0 in sections:
+        end_to_end(tmp, repeats, args.memory)
+    if 1 in sections:
+        speed(tmp, repeats, args.quick)
+    if 2 in sections:
+        control(tmp)
+    if 3 in sections:
+        realtime(tmp, repeats, args.quick)
+    if 4 in sections:
+        bus(tmp)
+    print(f"(run directories under {tmp})")
+    return 0
 
+
+def speed(tmp: Path, repeats: int, quick: bool) -> None:
     print("1. lockstep speed, gymnast Case 1 at 1 kHz (control loop vs simulated time)")
     factors: dict[str, list[float]] = {"polling (default)": [], "--poll-us 0 (sleep)": []}
     for i in range(repeats):  # the two side by side, alternating, on the same machine
@@ -82,7 +175,7 @@ def main() -> int:
                 "--variant",
                 "servo_coupled",
                 "--duration",
-                "3" if args.quick else "5",
+                "3" if quick else "5",
                 *extra,
             )
             factors[label].append(r["realtime_factor"])
@@ -93,6 +186,8 @@ def main() -> int:
         )
     print("   target >= 2, aim 5")
 
+
+def control(tmp: Path) -> None:
     print("2. lockstep control figures")
     for case in (1, 2):
         for rate in (1000, 200):
@@ -123,6 +218,8 @@ def main() -> int:
         f"({r['frames_logged']} and {r2['frames_logged']} frames)"
     )
 
+
+def realtime(tmp: Path, repeats: int, quick: bool) -> None:
     print("3. realtime at 1 kHz, motor step: SYNC lateness (us)")
     ratios = []
     for i in range(repeats):
@@ -132,7 +229,7 @@ def main() -> int:
             "--mode",
             "realtime",
             "--duration",
-            "1" if args.quick else "2",
+            "1" if quick else "2",
         )
         bench = r["timing"]["sync_lateness_us"]
         base = r["baseline"]["sync_lateness_us"]
@@ -146,6 +243,8 @@ def main() -> int:
         )
     print(f"   p99 ratio bench/baseline: median {statistics.median(ratios):.2f} (aim <= 1.5)")
 
+
+def bus(tmp: Path) -> None:
     print("4. modelled bus load at 1 Mbit/s, every shipped scenario at its rate (lockstep)")
     for path in sorted(SCENARIOS.glob("*.toml")):
         r = run(path.name, tmp / f"bus_{path.stem}", "--duration", "1")
@@ -155,8 +254,6 @@ def main() -> int:
             f"   {path.stem:16s} mean {b['mean']:5.1f} %  busiest cycle {b['max']:5.1f} %  "
             f"{'ok' if ok else 'OVER'}"
         )
-    print(f"(run directories under {tmp})")
-    return 0
 
 
 if __name__ == "__main__":

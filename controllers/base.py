@@ -135,13 +135,19 @@ class JointStates:
     velocity : ndarray, shape (n,)
         Estimated velocities (rad/s), from the velocity estimator.
     torque : ndarray, shape (n_act,)
-        Measured joint torques (N·m), from each drive's torque actual value.
+        Measured joint torques (N·m), from each drive's torque actual value; for a drive whose
+        sample did not come this cycle, its last measured one (0 before the first).
+    disturbance : ndarray, shape (n,), optional
+        The estimator's acceleration bias (rad/s²): what the design model's accelerations miss,
+        a disturbance estimate (zeros for the constant-velocity estimator; None where no
+        estimator ran).
     """
 
     t: float
     position: FloatArray
     velocity: FloatArray
     torque: FloatArray
+    disturbance: FloatArray | None = None
 
 
 @dataclass(frozen=True)
@@ -178,8 +184,8 @@ class Controller(ABC):
 
     def __init__(self, plant: PlantInfo, **params: Any) -> None:
         if params:
-            raise ConfigError(
-                f"{type(self).__name__}: unknown parameter(s) {', '.join(sorted(params))}"
+            raise ConfigError(  # the keys under controller.params (build_controller's prefix)
+                f"{', '.join(sorted(params))}: unknown parameter(s) of {type(self).__name__}"
             )
         self.plant = plant
         self.saturated_cycles = 0

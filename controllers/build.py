@@ -3,12 +3,20 @@
 from __future__ import annotations
 
 import inspect
+import re
 from typing import Any
 
 import numpy as np
 
 from controllers.base import Controller, PlantInfo, load_controller_class
-from controllers.estimator import FastKalmanVelocityEstimator, KalmanVelocityEstimator
+from controllers.estimator import (
+    DesignAcceleration,
+    FastKalmanVelocityEstimator,
+    FastTorqueInputEstimator,
+    KalmanVelocityEstimator,
+    TorqueInputEstimator,
+    VelocityEstimator,
+)
 from hil.core.config import ControllerConfig, EstimatorConfig
 from hil.core.errors import ConfigError
 from plant_emulator.drive import ServoDrive
@@ -62,12 +70,45 @@ def build_controller(
         return cls(info if info is not None else plant_info(plant), **params)
     except TypeError as err:
         raise ConfigError(f"controller.params: {err}") from err
+    except ConfigError as err:  # a law names its key under controller.params: the full path
+        raise ConfigError(_with_key(str(err))) from err
+
+
+#: a message that begins with its key(s) under ``controller.params`` (``fuzzy.Ke (=...)``,
+#: ``pid.kp, pid.x: unknown``, ``Q needs ...``)
+_KEYS_FIRST = re.compile(r"^([A-Za-z_][\w.]*(?:, [A-Za-z_][\w.]*)*)(?= \(=|:| needs | must )")
+
+
+def _with_key(msg: str) -> str:
+    """A law's message with the full dotted key(s): ``controller.params.fuzzy.Ke (=...) ...``
+    where it begins with its key(s) (the shipped laws' messages do), else
+    ``controller.params: <msg>``."""
+    if msg.startswith("controller."):
+        return msg
+    m = _KEYS_FIRST.match(msg)
+    if m is None:
+        return f"controller.params: {msg}"
+    keys = ", ".join(f"controller.params.{k}" for k in m.group(1).split(", "))
+    return keys + msg[m.end() :]
 
 
 def build_estimator(
-    cfg: EstimatorConfig, resolution: np.ndarray, period: float
-) -> KalmanVelocityEstimator | FastKalmanVelocityEstimator:
-    """The scenario's velocity estimator (same filter, two implementations: see the module)."""
-    accel = cfg.accel_std if len(cfg.accel_std) != 1 else cfg.accel_std[0]
-    cls = KalmanVelocityEstimator if cfg.backend == "filterpy" else FastKalmanVelocityEstimator
-    return cls(resolution, period, accel)
+    cfg: EstimatorConfig,
+    resolution: np.ndarray,
+    period: float,
+    design: CoupledPlant | None = None,
+) -> VelocityEstimator:
+    """The scenario's velocity estimator (``cfg.model``, ``cfg.backend``: see
+    :mod:`controllers.estimator`). The torque-input model needs ``design``, the design model
+    (the controller's own plant model: never the emulated plant's state)."""
+    filterpy = cfg.backend == "filterpy"
+    if cfg.model == "constant_velocity":
+        accel = cfg.accel_std if len(cfg.accel_std) != 1 else cfg.accel_std[0]
+        cls = KalmanVelocityEstimator if filterpy else FastKalmanVelocityEstimator
+        return cls(resolution, period, accel)
+    if design is None:
+        raise ConfigError('estimator.model = "torque_input" needs the design model')
+    model = DesignAcceleration(design, cfg.model_every)
+    bias = cfg.bias_std if len(cfg.bias_std) != 1 else cfg.bias_std[0]
+    tcls = TorqueInputEstimator if filterpy else FastTorqueInputEstimator
+    return tcls(resolution, period, bias, model)

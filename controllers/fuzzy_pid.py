@@ -103,6 +103,10 @@ def fuzzy_inference(E: float, EC: float) -> float:
     return float((w * _RULE_VALUES).sum() / w.sum())
 
 
+def _is_number(v: object) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
 def _to_axis(x: float, lo: float, hi: float) -> float:
     return (2.0 * x - (lo + hi)) / (hi - lo) * 3.0
 
@@ -125,29 +129,32 @@ class FuzzyParams:
     transfer_tau: float = 5e-3
 
     def __post_init__(self) -> None:
+        # messages name the key under controller.params (build_controller adds the prefix)
         for name in ("Ke", "Kec", "Ku", "increment_period", "transfer_tau"):
             v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ConfigError(f"fuzzy_pid: {name} (={v!r}) must be a finite number > 0")
-        if not (math.isfinite(self.e0) and self.e0 >= 0):
-            raise ConfigError(f"fuzzy_pid: e0 (={self.e0!r}) must be >= 0")
+            if not (_is_number(v) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"fuzzy.{name} (={v!r}) must be a finite number > 0")
+        if not (_is_number(self.e0) and math.isfinite(self.e0) and self.e0 >= 0):
+            raise ConfigError(f"fuzzy.e0 (={self.e0!r}) must be a finite number >= 0")
         for name in ("e_universe", "ec_universe", "u_universe"):
-            lo, hi = getattr(self, name)
-            if not (math.isfinite(lo) and math.isfinite(hi) and lo < 0 < hi):
-                raise ConfigError(f"fuzzy_pid: {name} (={[lo, hi]!r}) must satisfy lo < 0 < hi")
+            pair = getattr(self, name)
+            ok = isinstance(pair, (list, tuple)) and len(pair) == 2 and all(map(_is_number, pair))
+            if not (ok and math.isfinite(pair[0]) and math.isfinite(pair[1])):
+                raise ConfigError(f"fuzzy.{name} (={pair!r}) must be a pair of numbers [lo, hi]")
+            lo, hi = pair
+            if not lo < 0 < hi:
+                raise ConfigError(f"fuzzy.{name} (={[lo, hi]!r}) must satisfy lo < 0 < hi")
             object.__setattr__(self, name, (float(lo), float(hi)))
         if self.ec_mode not in ("derivative", "difference"):
             raise ConfigError(
-                f"fuzzy_pid: ec_mode (={self.ec_mode!r}) must be 'derivative' or 'difference'"
+                f"fuzzy.ec_mode (={self.ec_mode!r}) must be 'derivative' or 'difference'"
             )
         if self.transfer not in ("decay", "integrator", "none"):
             raise ConfigError(
-                f"fuzzy_pid: transfer (={self.transfer!r}) must be 'decay', 'integrator' or 'none'"
+                f"fuzzy.transfer (={self.transfer!r}) must be 'decay', 'integrator' or 'none'"
             )
         if self.output not in ("absolute", "increment"):
-            raise ConfigError(
-                f"fuzzy_pid: output (={self.output!r}) must be 'absolute' or 'increment'"
-            )
+            raise ConfigError(f"fuzzy.output (={self.output!r}) must be 'absolute' or 'increment'")
 
     def fuzzy_u(self, e: float, ec: float) -> float:
         """Fuzzy output ``Ku·u`` for error ``e`` and error change ``ec`` (not integrated)."""
@@ -190,7 +197,7 @@ def per_joint(
             continue
         if len(v) != k:
             raise ConfigError(
-                f"fuzzy_pid: {where}.{key} needs one value or {k} (one per joint: "
+                f"{where}.{key} needs one value or {k} (one per joint: "
                 f"{', '.join(joints)}), got a list of {len(v)}"
             )
         for d, x in zip(out, v, strict=True):
@@ -241,11 +248,9 @@ class FuzzyPIDController(Controller):
     ) -> None:
         super().__init__(plant, **params)
         if mode not in ("fuzzy_pid", "fuzzy", "pid"):
-            raise ConfigError(f"fuzzy_pid: mode (={mode!r}) must be 'fuzzy_pid', 'fuzzy' or 'pid'")
+            raise ConfigError(f"mode (={mode!r}) must be 'fuzzy_pid', 'fuzzy' or 'pid'")
         if output_unit not in ("current", "torque"):
-            raise ConfigError(
-                f"fuzzy_pid: output_unit (={output_unit!r}) must be 'current' or 'torque'"
-            )
+            raise ConfigError(f"output_unit (={output_unit!r}) must be 'current' or 'torque'")
         self.name = mode
         self.mode = mode
         names = [plant.joint_names[i] for i in plant.actuated] if joints is None else list(joints)
@@ -253,7 +258,7 @@ class FuzzyPIDController(Controller):
         act = list(plant.actuated)
         for j, name in zip(self.joints, names, strict=True):
             if j not in act:
-                raise ConfigError(f"fuzzy_pid: joint {name!r} is not actuated")
+                raise ConfigError(f"joints: joint {name!r} is not actuated")
         self.slots = [act.index(j) for j in self.joints]
         self.reference = (
             reference
@@ -270,8 +275,11 @@ class FuzzyPIDController(Controller):
         for name, table in zip(names, fuzzy_tables, strict=True):
             try:
                 per_joint_params.append(FuzzyParams(**table))
-            except TypeError as err:
-                raise ConfigError(f"fuzzy_pid: bad fuzzy parameter: {err}") from err
+            except TypeError as err:  # an unknown key: the dataclass names it
+                extra = sorted(set(table) - set(FuzzyParams.__dataclass_fields__))
+                raise ConfigError(
+                    f"fuzzy.{', fuzzy.'.join(extra) or '?'}: unknown fuzzy parameter ({err})"
+                ) from err
             except ConfigError as err:
                 raise ConfigError(f"{err} (joint {name})") from err
         #: the fuzzy part's parameters, one per controlled joint
@@ -285,10 +293,10 @@ class FuzzyPIDController(Controller):
         pid = dict(pid or {})
         tuning = pid.pop("tuning", None)
         if tuning not in (None, "ziegler_nichols"):
-            raise ConfigError(f"fuzzy_pid: pid.tuning (={tuning!r}) must be 'ziegler_nichols'")
+            raise ConfigError(f"pid.tuning (={tuning!r}) must be 'ziegler_nichols'")
         unknown = set(pid) - {"kp", "ki", "kd"}
         if unknown:
-            raise ConfigError(f"fuzzy_pid: unknown pid parameter(s) {', '.join(sorted(unknown))}")
+            raise ConfigError(f"pid.{', pid.'.join(sorted(unknown))}: unknown pid parameter(s)")
         if tuning is None:
             self.pids = [
                 PID(**{"kp": 4.43, "ki": 672.0, "kd": 0.698, **table})
@@ -296,9 +304,7 @@ class FuzzyPIDController(Controller):
             ]
         else:
             if model is None:
-                raise ConfigError(
-                    "fuzzy_pid: pid.tuning = 'ziegler_nichols' needs the design model"
-                )
+                raise ConfigError("pid.tuning = 'ziegler_nichols' needs the design model")
             self.zn = [
                 ultimate_gain(*joint_tf(model, j, s, self.scale[k]))
                 for k, (j, s) in enumerate(zip(self.joints, self.slots, strict=True))

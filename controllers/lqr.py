@@ -155,13 +155,16 @@ _riccati_gain = gain
 
 
 def _diag(values: Sequence[float] | FloatArray, n: int, key: str) -> FloatArray:
-    arr = np.asarray(values, dtype=float)
+    try:
+        arr = np.asarray(values, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{key} (={values!r}) must be numbers") from None
     if arr.ndim == 1:
         if arr.shape != (n,):
-            raise ConfigError(f"lqr: {key} needs {n} diagonal entries, got {arr.shape[0]}")
+            raise ConfigError(f"{key} needs {n} diagonal entries, got {arr.shape[0]}")
         arr = np.diag(arr)
     if arr.shape != (n, n) or not np.all(np.isfinite(arr)):
-        raise ConfigError(f"lqr: {key} must be {n} finite diagonal entries or an {n}x{n} matrix")
+        raise ConfigError(f"{key} must be {n} finite diagonal entries or an {n}x{n} matrix")
     return arr
 
 
@@ -201,17 +204,18 @@ class LQRController(Controller):
         mech = model.mechanism if isinstance(model, CoupledPlant) else model
         if gain == "paper":
             model = mech  # the paper's K is a state feedback of the mechanism alone
-        self.q_eq = np.asarray(mech.home if q_eq is None else q_eq, dtype=float)
-        if self.q_eq.shape != (mech.n,):
-            raise ConfigError(f"lqr: q_eq needs {mech.n} values, got {self.q_eq.shape}")
+        try:
+            self.q_eq = np.asarray(mech.home if q_eq is None else q_eq, dtype=float)
+        except (TypeError, ValueError):
+            raise ConfigError(f"q_eq (={q_eq!r}) must be {mech.n} angles (rad)") from None
+        if self.q_eq.shape != (mech.n,) or not np.all(np.isfinite(self.q_eq)):
+            raise ConfigError(f"q_eq needs {mech.n} finite values, got {q_eq!r}")
         x_eq, self.u_eq = equilibrium(model, self.q_eq)
         self.coupled = isinstance(model, CoupledPlant)
         self.i_eq = x_eq[2 * mech.n :] if self.coupled else np.zeros(0)
         if gain == "paper":
             if PAPER_K.shape != (plant.n_act, 2 * plant.n):
-                raise ConfigError(
-                    "lqr: gain = 'paper' is paper 001's K, for the gymnast mechanism only"
-                )
+                raise ConfigError("gain = 'paper' is paper 001's K, for the gymnast mechanism only")
             self.K = PAPER_K.copy()
         elif gain == "design":
             A, B = linearize(model, self.q_eq)
@@ -222,7 +226,7 @@ class LQRController(Controller):
             Rm = _diag(np.ones(nu) if R is None else R, nu, "R")
             self.K = _riccati_gain(A, B, Qm, Rm)
         else:
-            raise ConfigError(f"lqr: gain (={gain!r}) must be 'paper' or 'design'")
+            raise ConfigError(f"gain (={gain!r}) must be 'paper' or 'design'")
         self.gain_name = gain
 
     def _compute(self, states: JointStates, dt: float) -> Commands:

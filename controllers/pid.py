@@ -29,8 +29,9 @@ class PID:
 
     def __init__(self, kp: float, ki: float = 0.0, kd: float = 0.0) -> None:
         for name, v in (("kp", kp), ("ki", ki), ("kd", kd)):
-            if not (math.isfinite(v) and v >= 0):
-                raise ConfigError(f"pid: {name} (={v!r}) must be a finite number >= 0")
+            number = isinstance(v, (int, float)) and not isinstance(v, bool)
+            if not (number and math.isfinite(v) and v >= 0):  # the key under controller.params
+                raise ConfigError(f"pid.{name} (={v!r}) must be a finite number >= 0")
         self.kp, self.ki, self.kd = float(kp), float(ki), float(kd)
         self.integral = 0.0
 

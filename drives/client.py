@@ -7,7 +7,9 @@ client runs a physical drive whose EDS it has never seen. Start-up (:meth:`NodeC
 
 1. NMT reset communication (or reset node, or enter pre-operational), wait for the boot-up;
 2. read 0x1000 and check the device profile (402 for a drive, 406 for an encoder), read 0x1018
-   and compare it with the expected identity if one is given;
+   and compare it with the expected identity if one is given; a serial number (0x1018 sub 4)
+   answered twice with different values is a duplicate node id (:class:`DuplicateNodeError`: two
+   devices with one id; on a physical bus their identical frames merge, their serials do not);
 3. configure every PDO the node has, by the CiA 301 procedure: set bit 31 of the COB-ID, write the
    transmission type (and event timer, inhibit time), mapping sub 0 = 0, the entries, sub 0 = n,
    then the COB-ID without bit 31; PDOs the configuration does not list are disabled, so a
@@ -67,11 +69,30 @@ from drives.nmt import BOOTUP_STATE, NmtCommand, NmtState, heartbeat_cob_id
 from drives.objects import DATA_TYPES
 from hil.core.errors import BusTimeoutError, ConfigError, ProtocolError
 
+#: how long after its SDO answer a second answer of 0x1018 sub 4 is awaited (s): another device
+#: with the same node id answers the same request within its own SDO response time
+DUPLICATE_WINDOW_S = 0.02
+
+
+class DuplicateNodeError(ProtocolError):
+    """Two devices answer one node id (0x1018's serial number answered twice, differently)."""
+
+    def __init__(self, node_id: int, serials: Sequence[int]) -> None:
+        self.node_id = node_id
+        self.serials = tuple(serials)
+        shown = " and ".join(f"0x{v:08X}" for v in self.serials)
+        super().__init__(
+            f"node {node_id}: duplicate node id: 0x1018 serial number answered {len(serials)} "
+            f"times ({shown}): two devices answer node id {node_id}"
+        )
+
+
 __all__ = [
     "DEFAULT_DRIVE_RPDOS",
     "DEFAULT_DRIVE_TPDOS",
     "DEFAULT_ENCODER_TPDOS",
     "DriveClient",
+    "DriveLimits",
     "DriveScaling",
     "DriveStartup",
     "EncoderClient",
@@ -82,6 +103,7 @@ __all__ = [
     "NodeStartup",
     "PdoConfig",
     "Setpoint",
+    "reenable_controlword",
 ]
 
 _U8, _U16, _U32, _I8, _I16, _I32 = 0x0005, 0x0006, 0x0007, 0x0002, 0x0003, 0x0004
@@ -387,6 +409,24 @@ class _Tx:
     get: Callable[[Setpoint], tuple[int | None, ...]] = field(repr=False)
 
 
+def reenable_controlword(statusword: int, previous: int, *, reset_allowed: bool) -> int:
+    """The controlword that moves a drive back toward OPERATION ENABLED over the cyclic path,
+    one command per SYNC cycle (pure; :func:`~drives.cia402.controlword_toward`).
+
+    In FAULT it gives the fault reset: bit 7 low, then high (the rising edge); where not
+    ``reset_allowed`` it holds ``previous`` (bit 7 stays as it was: no new edge), so that a reset
+    that did not clear the fault is retried at the caller's rate. From SWITCH ON DISABLED on it
+    gives shutdown, switch on, enable operation. A statusword of no CiA 402 state: ``previous``.
+    """
+    try:
+        state = state_from_statusword(statusword)
+    except ProtocolError:
+        return previous
+    if state is Cia402State.FAULT and not reset_allowed:
+        return previous
+    return controlword_toward(state, Cia402State.OPERATION_ENABLED, previous)
+
+
 def _getter(names: Sequence[str]) -> Callable[[Setpoint], tuple[int | None, ...]]:
     """The values of ``names`` from a Setpoint, as a tuple (one C call: operator.attrgetter)."""
     get = operator.attrgetter(*names)
@@ -406,7 +446,8 @@ class DriveScaling:
 
     Attributes: the rated torque (0x6076, N·m, motor side) and current (0x6075, A), the largest
     torque (0x6072, per mille of the rated torque), the encoder increments per motor revolution
-    (0x608F) and the gear ratio (0x6091, motor revolutions per shaft revolution).
+    (0x608F) and the gear ratio (0x6091, motor revolutions per shaft revolution); the optional
+    objects the drive does not have (``absent``: their values were taken from the design).
     """
 
     rated_torque_nm: float  # 0x6076, motor side
@@ -414,6 +455,8 @@ class DriveScaling:
     max_torque_permille: int  # 0x6072
     increments_per_rev: float  # 0x608F: increments per motor revolution
     gear_ratio: float  # 0x6091: motor revolutions per shaft revolution
+    #: the optional objects the drive does not have, whose values were taken from elsewhere
+    absent: tuple[str, ...] = ()
 
     @property
     def joint_rad_per_increment(self) -> float:
@@ -422,6 +465,19 @@ class DriveScaling:
     @property
     def joint_nm_per_permille(self) -> float:
         return self.gear_ratio * self.rated_torque_nm / 1000.0
+
+
+@dataclass(frozen=True)
+class DriveLimits:
+    """Limits to write to a drive, in its own units (None: left as the drive has them).
+
+    Attributes: the software position limits 0x607D (min, max; increments), the max profile
+    velocity 0x607F (increments/s), the max torque 0x6072 (per mille of 0x6076).
+    """
+
+    position_inc: tuple[int, int] | None = None
+    velocity_inc_s: int | None = None
+    torque_permille: int | None = None
 
 
 class NodeClient:
@@ -471,6 +527,11 @@ class NodeClient:
     def tpdo_cob_ids(self) -> frozenset[int]:
         """COB-IDs of the configured TPDOs (to route received frames)."""
         return frozenset(self._rx)
+
+    def tpdo_size(self, cob_id: int) -> int:
+        """Data length (bytes) of the configured TPDO ``cob_id``: a frame on it of any other
+        length is malformed."""
+        return self._rx[cob_id].codec.size
 
     def rpdo_codec(self, number: int = 1) -> PdoCodec:
         """Codec of a configured RPDO (``.layout()`` prints its frame)."""
@@ -539,6 +600,20 @@ class NodeClient:
             Wrong device profile or identity, an SDO abort (the message names the object).
         """
         self.reset_and_wait()
+        self.configure(operational=operational)
+
+    def configure(self, *, operational: bool = True) -> None:
+        """Steps 2-6 of :meth:`start_up` on a node that has booted: identity, PDO mappings,
+        heartbeat and SYNC monitoring, the profile's objects, NMT start (with ``operational``).
+
+        What the master does again after a node rebooted on its own (a reset it did not
+        command, its object dictionary back at its defaults); no NMT reset is sent.
+
+        Raises
+        ------
+        BusTimeoutError, ProtocolError
+            As :meth:`start_up`.
+        """
         self.check_identity()
         self.configure_pdos()
         self.configure_monitoring()
@@ -624,8 +699,10 @@ class NodeClient:
             )
         entries = self.read(0x1018, 0, _U8)
         got: list[int | None] = [None] * 4
-        for sub in range(1, min(entries, 4) + 1):
+        for sub in range(1, min(entries, 3) + 1):
             got[sub - 1] = self.read(0x1018, sub, _U32)
+        if entries >= 4:
+            got[3] = self._read_serial()
         identity = Identity(got[0] or 0, got[1] or 0, got[2], got[3])
         want = self.config.identity
         if want is not None:
@@ -638,6 +715,35 @@ class NodeClient:
                         f"node {nid}: 0x1018 {name} is {shown}, expected 0x{expected:08X}"
                     )
         return identity
+
+    def _read_serial(self) -> int:
+        """0x1018 sub 4, watching every expedited answer to it for :data:`DUPLICATE_WINDOW_S`
+        after the first (canopen's SDO client keeps the first and drops the rest).
+
+        Raises
+        ------
+        DuplicateNodeError
+            Answers with different serial numbers.
+        """
+        nid = self.config.node_id
+        answers: list[int] = []
+
+        def on_response(can_id: int, data: bytearray, timestamp: float) -> None:
+            # expedited upload response (scs 2, e = s = 1) of 0x1018 sub 4 with 4 data bytes
+            if len(data) == 8 and data[0] & 0xE3 == 0x43 and data[1:4] == b"\x18\x10\x04":
+                answers.append(int.from_bytes(data[4:8], "little"))
+
+        cob = cob_ids.sdo_response(nid)
+        self.network.subscribe(cob, on_response)
+        try:
+            serial = self.read(0x1018, 4, _U32)
+            time.sleep(DUPLICATE_WINDOW_S)
+        finally:
+            self.network.unsubscribe(cob, on_response)
+        distinct = list(dict.fromkeys(answers))
+        if len(distinct) > 1:
+            raise DuplicateNodeError(nid, distinct)
+        return serial
 
     def configure_pdos(self) -> None:
         """Configure (or disable) every RPDO and TPDO the node has, by the CiA 301 procedure."""
@@ -724,6 +830,14 @@ class NodeClient:
             )
         return int(struct.unpack("<" + dtype.fmt, raw)[0])
 
+    def read_optional(self, index: int, subindex: int, data_type: int) -> int | None:
+        """:meth:`read` of an optional object: None where the node does not have it (abort
+        0x06020000 or 0x06090011)."""
+        try:
+            return self.read(index, subindex, data_type, missing_ok=True)
+        except _MissingError:
+            return None
+
     def write(
         self, index: int, subindex: int, value: int, data_type: int, *, missing_ok: bool = False
     ) -> None:
@@ -774,17 +888,75 @@ class DriveClient(NodeClient):
         super().__init__(network, config, object_dictionary=object_dictionary)
         self._controlword: int | None = None
 
-    def read_scaling(self) -> DriveScaling:
-        """The drive's units by SDO: 0x6076, 0x6075, 0x6072, 0x608F and 0x6091."""
-        num, den = self.read(0x6091, 1, _U32), self.read(0x6091, 2, _U32)
-        inc, revs = self.read(0x608F, 1, _U32), self.read(0x608F, 2, _U32)
+    def read_scaling(self, fallback: DriveScaling | None = None) -> DriveScaling:
+        """The drive's units by SDO: 0x6076, 0x6075, 0x6072, 0x608F and 0x6091.
+
+        0x608F and 0x6091 are optional in CiA 402: where the drive does not have one (abort
+        0x06020000 / 0x06090011) its value is taken from ``fallback`` and its index named in
+        :attr:`DriveScaling.absent`.
+
+        Raises
+        ------
+        ProtocolError
+            An optional object is absent and there is no ``fallback``; or another abort.
+        """
+        absent: list[str] = []
+        ratio = self._optional_fraction(0x6091, "gear ratio", absent)
+        inc = self._optional_fraction(0x608F, "position encoder resolution", absent)
+        if absent:
+            if fallback is None:
+                raise ProtocolError(
+                    f"node {self.config.node_id}: {' and '.join(absent)} absent and nothing to "
+                    "take in their place"
+                )
+            ratio = fallback.gear_ratio if ratio is None else ratio
+            inc = fallback.increments_per_rev if inc is None else inc
+        assert ratio is not None
+        assert inc is not None
         return DriveScaling(
             rated_torque_nm=self.read(0x6076, 0, _U32) / 1000.0,
             rated_current_a=self.read(0x6075, 0, _U32) / 1000.0,
             max_torque_permille=self.read(0x6072, 0, _U16),
-            increments_per_rev=inc / revs,
-            gear_ratio=num / den,
+            increments_per_rev=inc,
+            gear_ratio=ratio,
+            absent=tuple(absent),
         )
+
+    def write_limits(self, limits: DriveLimits) -> None:
+        """Write the limits that are given (0x607D, 0x607F, 0x6072) and read each back.
+
+        Raises
+        ------
+        ProtocolError
+            An abort, or a value read back that is not the one written (names the object).
+        """
+        writes: list[tuple[int, int, int, int]] = []
+        if limits.position_inc is not None:
+            low, high = limits.position_inc
+            writes += [(0x607D, 1, low, _I32), (0x607D, 2, high, _I32)]
+        if limits.velocity_inc_s is not None:
+            writes.append((0x607F, 0, limits.velocity_inc_s, _U32))
+        if limits.torque_permille is not None:
+            writes.append((0x6072, 0, limits.torque_permille, _U16))
+        for index, sub, value, dtype in writes:
+            self.write(index, sub, value, dtype)
+            back = self.read(index, sub, dtype)
+            if back != value:
+                raise ProtocolError(
+                    f"node {self.config.node_id}: 0x{index:04X}:{sub:02X} reads back {back} after "
+                    f"{value} was written"
+                )
+
+    def _optional_fraction(self, index: int, name: str, absent: list[str]) -> float | None:
+        """sub 1 / sub 2 of ``index``; None (its name appended to ``absent``) where absent."""
+        num = self.read_optional(index, 1, _U32)
+        den = self.read_optional(index, 2, _U32) if num is not None else None
+        if num is None or den is None:
+            absent.append(f"0x{index:04X} ({name})")
+            return None
+        if den == 0:
+            raise ProtocolError(f"node {self.config.node_id}: 0x{index:04X}:02 ({name}) is 0")
+        return num / den
 
     def _configure_profile(self) -> None:
         cfg = self.config
@@ -882,13 +1054,22 @@ class DriveClient(NodeClient):
             state = new
         return state
 
-    def enable(self, timeout_s: float | None = None) -> Setpoint:
+    def enable(
+        self, timeout_s: float | None = None, *, torque_limit_permille: int | None = None
+    ) -> Setpoint:
         """Make the targets safe for the mode in force, then walk to OPERATION ENABLED.
 
         CSP: target position = position actual (no jump); CSV: target velocity 0; CST: target
-        torque 0. Returns the :class:`Setpoint` that holds the drive where it is, for the first
-        cyclic RPDO.
+        torque 0. With ``torque_limit_permille`` the enable runs with 0x6072 at most that (a
+        first enable at a reduced torque), and 0x6072 is written back once enabled. Returns the
+        :class:`Setpoint` that holds the drive where it is, for the first cyclic RPDO.
         """
+        if torque_limit_permille is not None:
+            full = self.read(0x6072, 0, _U16)
+            self.write(0x6072, 0, min(full, torque_limit_permille), _U16)
+            setpoint = self.enable(timeout_s)
+            self.write(0x6072, 0, full, _U16)
+            return setpoint
         mode = self.read(0x6061, 0, _I8)
         position = 0
         if mode == OperationMode.CYCLIC_SYNCHRONOUS_POSITION:

@@ -50,8 +50,12 @@ ERR_OVER_TEMPERATURE = 0x4310
 #: CiA 301 reference stack CANopenNode does (CO_EM_SYNC_TIME_OUT / CO_EMC_COMMUNICATION);
 #: CiA 301 defines no code of its own for a SYNC timeout.
 ERR_SYNC_TIMEOUT = 0x8100
+#: CAN in error passive mode (the transmit error counter reached 128).
+ERR_CAN_PASSIVE = 0x8120
 #: life guard or heartbeat error (a monitored heartbeat is lost).
 ERR_HEARTBEAT = 0x8130
+#: recovered from bus off.
+ERR_BUS_OFF_RECOVERED = 0x8140
 #: PDO not processed due to length error (RPDO shorter than mapped).
 ERR_RPDO_LENGTH = 0x8210
 #: PDO length exceeded (RPDO longer than mapped; the mapped part is used).
@@ -63,6 +67,10 @@ ERR_RPDO_TIMEOUT = 0x8250
 #: the NMT master stopped or reset the node's communication while the power stage was on
 #: (the CiA 402 "abort connection" events of 0x6007); reported as a generic communication error.
 ERR_NMT_STOP = 0x8100
+#: manufacturer-specific (this bench's emulated drives): the emulated mechanism reached the edge
+#: of its model (a singular configuration); on a physical rig it would be at its end stop. The
+#: mechanism stays jammed there and the fault cannot be reset.
+ERR_MECHANISM_JAMMED = 0xFF01
 
 EMCY_DESCRIPTIONS: dict[int, str] = {
     ERR_RESET: "error reset / no error",
@@ -75,6 +83,7 @@ EMCY_DESCRIPTIONS: dict[int, str] = {
     ERR_RPDO_LENGTH_EXCEEDED: "RPDO longer than mapped",
     ERR_SYNC_LENGTH: "unexpected SYNC data length",
     ERR_RPDO_TIMEOUT: "RPDO deadline missed (event timer)",
+    ERR_MECHANISM_JAMMED: "emulated mechanism jammed at the edge of its model (a singularity)",
 }
 
 

@@ -22,6 +22,7 @@ __all__ = [
     "heartbeat_cob_id",
     "heartbeat_message",
     "nmt_message",
+    "sync_accepted",
     "sync_message",
 ]
 
@@ -77,3 +78,9 @@ def heartbeat_message(node_id: int, state: NmtState, timestamp: float = 0.0) -> 
 def sync_message() -> can.Message:
     """The SYNC frame ``080#`` (no data: the bench's SYNC has no counter, 0x1019 = 0)."""
     return can.Message(arbitration_id=cob_ids.SYNC, data=b"", is_extended_id=False)
+
+
+def sync_accepted(data: bytes | bytearray) -> bool:
+    """Whether a node consumes a SYNC with this data: none (0x1019 = 0, no counter); any other
+    length is EMCY 0x8240 and the SYNC is ignored (nothing samples, nothing moves)."""
+    return len(data) == 0

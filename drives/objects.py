@@ -17,6 +17,8 @@ from canopen.objectdictionary import ObjectDictionary, import_od
 from hil.core.errors import ConfigError
 
 __all__ = [
+    "CLOCK_MODES",
+    "CLOCK_MODE_INDEX",
     "DATA_TYPES",
     "EDS_FILES",
     "SIGNALS",
@@ -28,12 +30,19 @@ __all__ = [
 
 _EDS_DIR = Path(__file__).resolve().parent / "eds"
 
+#: manufacturer object of the emulated drive (UNSIGNED8, ro): the clock it runs on. A physical
+#: drive has no such object (0x06020000): it runs on the wall clock.
+CLOCK_MODE_INDEX = 0x2002
+#: 0x2002 value -> clock mode: 0 the wall clock (``realtime``), 1 simulated time advanced one
+#: period per SYNC (``lockstep``)
+CLOCK_MODES: dict[int, str] = {0: "realtime", 1: "lockstep"}
+
 #: kind -> file name of the EDS shipped in ``drives/eds``.
 EDS_FILES: dict[str, str] = {"drive": "servo_drive.eds", "encoder": "encoder.eds"}
 
 
-def eds_path(kind: str = "drive") -> Path:
-    """Path of a shipped EDS file.
+def eds_path(kind: str = "drive") -> str:
+    """Path of a shipped EDS file, as the ``str`` that canopen takes.
 
     Parameters
     ----------
@@ -43,8 +52,9 @@ def eds_path(kind: str = "drive") -> Path:
 
     Returns
     -------
-    pathlib.Path
-        Absolute path. ``canopen`` wants a ``str``: ``canopen.RemoteNode(5, str(eds_path()))``.
+    str
+        Absolute path, as canopen's ``import_od`` wants it (a :class:`pathlib.Path` fails there):
+        ``canopen.RemoteNode(5, eds_path())``, ``import_od(eds_path("encoder"), 9)``.
 
     Raises
     ------
@@ -56,7 +66,7 @@ def eds_path(kind: str = "drive") -> Path:
     except KeyError:
         allowed = ", ".join(repr(k) for k in EDS_FILES)
         raise ConfigError(f"eds_path: unknown kind {kind!r}; allowed: {allowed}") from None
-    return _EDS_DIR / name
+    return str(_EDS_DIR / name)
 
 
 def load_object_dictionary(eds: str | Path, node_id: int) -> ObjectDictionary:

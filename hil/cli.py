@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
 from collections.abc import Sequence
 
@@ -26,6 +27,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "check": ("check", "validate scenario files: every problem named with its key"),
     "run": ("run", "run a scenario over the bus: recorder, emulator and controller processes"),
     "report": ("report", "rebuild a run directory's report and plots from its files"),
+    "dbc": ("dbc", "write a scenario's bus as a DBC file: every node's PDOs, scaled, with units"),
+    "vcan": ("vcan", "run a command with SocketCAN vcan interfaces, even on a kernel without CAN"),
 }
 
 
@@ -46,6 +49,20 @@ def _build_parser(argv: Sequence[str]) -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``hil`` console script; returns the process exit code."""
+    from hil.processes.supervisor import join_supervisor, supervised
+
+    join_supervisor()  # a child of ``hil run``: dies with it (nothing otherwise)
+    try:
+        return _main(argv)
+    finally:
+        if supervised() is not None:
+            # the work is done: a SIGTERM from the supervisor now must not kill the process in
+            # its teardown (Python restores the default action then), which would hide its exit
+            # status (an emulator that failed, exit 2, would read as killed)
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
+def _main(argv: Sequence[str] | None) -> int:
     args_list = list(sys.argv[1:] if argv is None else argv)
     parser = _build_parser(args_list)
     args = parser.parse_args(args_list)
@@ -60,6 +77,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    except OSError as err:  # a full disk, a folder that cannot be written: said, no traceback
+        where = f": {err.filename}" if err.filename else ""
+        print(f"hil {args.command}: error: {err.strerror or err}{where}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":  # pragma: no cover

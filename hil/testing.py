@@ -2,6 +2,9 @@
 own tests of a controller against emulated drives). Imports pytest, so only tests import this.
 
 - :func:`socketcan_spec`: a SocketCAN interface, or the test skipped saying why there is none;
+- :func:`needs_cpus`: skip a realtime test where its processes cannot run at once;
+- :func:`timeout_scale` and :func:`scaled`: how much slower than the reference machine this one
+  exchanges messages between processes (calibrated once), and a timeout stretched by that;
 - :func:`boot` and :func:`remote_node`: a python ``canopen`` master's view of an emulated node,
   booted (reset communication, then the boot-up message awaited);
 - :func:`base_node_402`: canopen's own CiA 402 client of a drive, set up and OPERATIONAL, and
@@ -10,7 +13,15 @@ own tests of a controller against emulated drives). Imports pytest, so only test
 
 from __future__ import annotations
 
+import functools
+import os
+import socket
+import subprocess
+import sys
 import threading
+import time
+from pathlib import Path
+from typing import Any
 
 import canopen
 from canopen.profiles.p402 import BaseNode402
@@ -19,14 +30,29 @@ from drives.nmt import BOOTUP_STATE, NmtCommand
 from drives.objects import eds_path
 from hil.transport.bus import BusSpec, socketcan_interfaces, socketcan_support
 
+#: the repository this package runs from (an editable install)
+REPO = Path(__file__).resolve().parent.parent
+
 __all__ = [
     "CYCLIC_MODES",
+    "REPO",
     "assert_sdo_abort",
     "base_node_402",
     "boot",
+    "eds_without",
+    "needs_cpus",
     "remote_node",
+    "run_hil",
+    "scaled",
     "socketcan_spec",
+    "timeout_scale",
 ]
+
+#: Median round trip of one small message between two processes over a socket pair on the
+#: reference machine (the 2-core VM the tests' timeouts were set on), s; see :func:`timeout_scale`.
+REFERENCE_ROUND_TRIP_S = 30e-6
+#: The scale never exceeds this (a broken calibration must not make a test wait for hours).
+MAX_TIMEOUT_SCALE = 20.0
 
 #: canopen's names of the cyclic synchronous modes, each one after the other and back to torque
 CYCLIC_MODES = (
@@ -49,9 +75,73 @@ def socketcan_spec(name: str) -> BusSpec:
     return BusSpec("socketcan", name)
 
 
-def boot(node: canopen.RemoteNode, timeout: float = 2.0) -> None:
+def needs_cpus(count: int, why: str) -> Any:
+    """A ``skipif`` mark: fewer than ``count`` CPUs are this process's (``sched_getaffinity``),
+    as in the one-CPU user-mode kernel of ``hil vcan``; ``why`` says what the test needs them
+    for. Only for realtime tests whose processes must run at the same time: a lockstep test
+    passes on one CPU."""
+    import pytest
+
+    cpus = len(os.sched_getaffinity(0))
+    return pytest.mark.skipif(
+        cpus < count, reason=f"realtime, needs {count} CPUs, this machine has {cpus}: {why}"
+    )
+
+
+def _round_trip_s(count: int = 200) -> float:
+    """Median time of ``count`` one-byte round trips between this process and a forked child
+    over a ``socketpair`` (s)."""
+    ours, theirs = socket.socketpair()
+    pid = os.fork()
+    if pid == 0:  # the child echoes, then leaves without running any cleanup of the parent
+        try:
+            ours.close()
+            for _ in range(count):
+                theirs.sendall(theirs.recv(1))
+        finally:
+            os._exit(0)
+    theirs.close()
+    times = []
+    try:
+        for _ in range(count):
+            start = time.perf_counter()
+            ours.sendall(b"x")
+            ours.recv(1)
+            times.append(time.perf_counter() - start)
+    finally:
+        ours.close()
+        os.waitpid(pid, 0)
+    times.sort()
+    return times[len(times) // 2]
+
+
+@functools.cache
+def timeout_scale() -> float:
+    """How many times slower than the reference machine this one passes messages between
+    processes: the median round trip between two processes (:func:`_round_trip_s`, best of
+    three) over :data:`REFERENCE_ROUND_TRIP_S`, at least 1, at most :data:`MAX_TIMEOUT_SCALE`.
+    Measured once per process.
+
+    Pure Python computes as fast in the user-mode kernel of ``hil vcan`` as on the host, but
+    every system call traps into that kernel: a round trip between two processes takes about
+    ten times as long there (220 µs against 22 µs measured on the reference machine), and so do
+    an SDO answer, a process start and a frame exchange. That is what the tests' timeouts wait
+    for, so that is what scales them.
+    """
+    measured = min(_round_trip_s() for _ in range(3))
+    return min(MAX_TIMEOUT_SCALE, max(1.0, measured / REFERENCE_ROUND_TRIP_S))
+
+
+def scaled(seconds: float) -> float:
+    """``seconds`` stretched by :func:`timeout_scale` (a deadline, never a period)."""
+    return seconds * timeout_scale()
+
+
+def boot(node: canopen.RemoteNode, timeout: float | None = None) -> None:
     """NMT reset communication of ``node``, then wait for its boot-up message (AssertionError if
-    none comes within ``timeout`` s)."""
+    none comes within ``timeout`` s; default 2 s, :func:`scaled`)."""
+    if timeout is None:
+        timeout = scaled(2.0)
     booted = threading.Event()
     node.nmt.add_heartbeat_callback(lambda state: booted.set() if state == BOOTUP_STATE else None)
     # reset communication: canopen sees the boot-up message
@@ -96,3 +186,34 @@ def assert_sdo_abort(
     with pytest.raises(canopen.SdoAbortedError) as caught:
         access()
     assert caught.value.code == code, f"abort 0x{caught.value.code:08X}, expected 0x{code:08X}"
+
+
+def eds_without(kind: str, dest: Path, *indices: int) -> Path:
+    """The shipped EDS of ``kind`` without the objects ``indices`` (a device that lacks them,
+    e.g. a drive without the optional 0x6091 and 0x608F), written to ``dest``."""
+    import re
+
+    from drives.objects import eds_path
+
+    text = Path(eds_path(kind)).read_text()
+    for index in indices:
+        text = re.sub(rf"\n\[{index:04X}(sub\d+)?\]\n(?:[^\[\n][^\n]*\n)*", "\n", text)
+        text = re.sub(rf"\n\d+=0x{index:04X}\n", "\n", text)
+    dest.write_text(text)
+    return dest
+
+
+def run_hil(
+    *args: str, timeout: float = 120.0, cwd: Path | None = None
+) -> subprocess.CompletedProcess[str]:
+    """``python -m hil ARGS`` as a user runs it (this interpreter, its output captured as text,
+    unbuffered), from ``cwd`` (default: the repository); its exit status is not checked."""
+    return subprocess.run(
+        [sys.executable, "-m", "hil", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=REPO if cwd is None else cwd,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        check=False,
+    )

@@ -162,14 +162,19 @@ class CoupledPlant:
 
     # -- dynamics ---------------------------------------------------------------------------
     def derivatives(
-        self, x: FloatArray, u: FloatArray, powered: Sequence[bool] | None = None
+        self,
+        x: FloatArray,
+        u: FloatArray,
+        powered: Sequence[bool] | None = None,
+        tau_ext: FloatArray | None = None,
     ) -> FloatArray:
         """``ẋ`` for state ``x`` and input ``u`` (held constant), shape ``(n_state,)``.
 
         ``powered`` (one bool per drive, default all True): a drive whose power stage is off
         has ``di/dt = 0`` (its current is held at the 0 :meth:`step` sets). The servo drives'
         current loops are evaluated as arrays (one numpy expression for all drives): this is the
-        integrator's hot path.
+        integrator's hot path. ``tau_ext`` (shape ``(n,)``, N·m, optional): an external torque on
+        each joint coordinate (a load, a disturbance), added to the drives'.
         """
         n = self.n
         q = x[:n]
@@ -200,11 +205,18 @@ class CoupledPlant:
             k = self._ideal
             lim = self._limits[k]
             tau[self.actuated[k]] = np.minimum(np.maximum(np.asarray(u, dtype=float)[k], -lim), lim)
+        if tau_ext is not None:
+            tau = tau + tau_ext
         xd[n : 2 * n] = np.linalg.solve(M + self._extra_inertia, tau - bias - self._damping * qd)
         return xd
 
     def step(
-        self, x: FloatArray, u: FloatArray, dt: float, powered: Sequence[bool] | None = None
+        self,
+        x: FloatArray,
+        u: FloatArray,
+        dt: float,
+        powered: Sequence[bool] | None = None,
+        tau_ext: FloatArray | None = None,
     ) -> FloatArray:
         """Advance the state by ``dt`` seconds with ``u`` held (RK4, sub-steps <= ``max_step``).
 
@@ -218,6 +230,10 @@ class CoupledPlant:
         powered : sequence of bool, optional
             Per drive, whether its power stage is on (default: all). The current of a drive
             that is off is set to 0 and held there: it applies no torque at all.
+        tau_ext : ndarray, shape (n,), optional
+            External torque on each joint coordinate (N·m), held over ``dt`` (see
+            :meth:`derivatives`). Integrated by the numpy RK4 (the compiled step has no such
+            input): the same scheme, results equal to rounding.
         """
         substeps = max(1, math.ceil(dt / self.max_step - 1e-9))
         h = dt / substeps
@@ -228,11 +244,11 @@ class CoupledPlant:
                 x[off] = 0.0
         if self._compile:
             self.warm_up()
-        if self._compiled is not None:  # the same arithmetic, compiled (plant_emulator.fast)
-            return self._compiled(x, u, h, substeps, powered)
+        if self._compiled is not None and tau_ext is None:  # the same arithmetic, compiled
+            return self._compiled(x, u, h, substeps, powered)  # (plant_emulator.fast)
 
         def f(x: FloatArray, u: FloatArray) -> FloatArray:
-            return self.derivatives(x, u, powered)
+            return self.derivatives(x, u, powered, tau_ext)
 
         for _ in range(substeps):
             k1 = f(x, u)

@@ -2,6 +2,15 @@
 
 ``no_leaked_processes`` (autouse) fails a test that leaves a child process of the test runner
 behind: every test that starts an emulator, a controller or a recorder must stop it.
+
+``canopen_timeouts_follow_the_machine`` (autouse, session): canopen's waits for an answer (the SDO
+answer, 0.3 s; BaseNode402's state and mode changes, 0.2-0.8 s) stretched by
+:func:`hil.testing.timeout_scale`, so that a canopen master of a test waits on a slow machine
+(the user-mode kernel of ``hil vcan``) in proportion to what it waits here.
+
+Each test's time limit (pytest-timeout: ``timeout`` in pyproject.toml, or the test's own
+``timeout`` mark) is stretched the same way, at most :data:`MAX_TEST_TIMEOUT_SCALE` times: a
+``hil run`` that takes 10 s here takes a minute and more in that kernel.
 """
 
 from __future__ import annotations
@@ -11,7 +20,11 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import canopen
 import pytest
+from canopen.profiles.p402 import BaseNode402
+
+from hil.testing import timeout_scale
 
 REPO = Path(__file__).resolve().parent.parent
 SCENARIOS = REPO / "scenarios"
@@ -27,6 +40,52 @@ def _children(pid: int) -> set[int]:
         if int(fields[1]) == pid and fields[0] != "Z":
             found.add(int(stat.parent.name))
     return found
+
+
+#: canopen's waits for an answer (class attributes, s), stretched by the machine's slowness
+_CANOPEN_TIMEOUTS = (
+    (canopen.sdo.SdoClient, "RESPONSE_TIMEOUT"),
+    *(
+        (BaseNode402, name)
+        for name in (
+            "TIMEOUT_RESET_FAULT",
+            "TIMEOUT_SWITCH_OP_MODE",
+            "TIMEOUT_SWITCH_STATE_FINAL",
+            "TIMEOUT_SWITCH_STATE_SINGLE",
+            "TIMEOUT_CHECK_TPDO",
+        )
+    ),
+)
+
+
+#: a test's time limit is stretched by the machine's slowness, at most this many times
+MAX_TEST_TIMEOUT_SCALE = 4.0
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    scale = min(MAX_TEST_TIMEOUT_SCALE, timeout_scale())
+    try:
+        default = float(config.getini("timeout") or 0.0)
+    except (ValueError, TypeError):  # pytest-timeout not loaded (-p no:timeout)
+        return
+    if scale <= 1.0:
+        return
+    for item in items:
+        own = item.get_closest_marker("timeout")
+        limit = float(own.args[0]) if own is not None and own.args else default
+        if limit > 0:
+            item.add_marker(pytest.mark.timeout(limit * scale), append=False)
+
+
+@pytest.fixture(autouse=True, scope="session")
+def canopen_timeouts_follow_the_machine() -> Iterator[None]:
+    defaults = [(cls, name, getattr(cls, name)) for cls, name in _CANOPEN_TIMEOUTS]
+    scale = timeout_scale()
+    for cls, name, default in defaults:
+        setattr(cls, name, default * scale)
+    yield
+    for cls, name, default in defaults:
+        setattr(cls, name, default)
 
 
 @pytest.fixture(autouse=True)

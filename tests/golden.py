@@ -40,8 +40,10 @@ GOLDEN = REPO / "tests" / "data" / "golden_runs.json"
 #: run length of each case (s): the scenario's own, cut to this (the gymnast's 10 s would cost CI
 #: a minute per variant; its frames over 0.5 s already carry every path of the loop)
 MAX_DURATION_S = 0.5
-#: figures compared to this relative tolerance (the frames are compared exactly)
-REL_TOL = 1e-9
+#: figures compared to this relative tolerance (the frames are compared exactly). Not tighter:
+#: numpy picks its SIMD kernels of sin, cos, exp by the CPU's features, and the offline run's
+#: figures (a float integration of thousands of steps) moved by 1e-8 between two x86-64 hosts
+REL_TOL = 1e-6
 
 
 @dataclass(frozen=True)
@@ -104,6 +106,11 @@ def normalised_error(text: str | None) -> str | None:
 
 
 _WALL_CLOCK = ("timing", "latency", "lateness", "compute", "realtime", "wall")
+#: the bus-load figures of the report group the frames log by SYNC, and frames of two senders
+#: reach the recorder in the order the OS delivers them (a drive's heartbeat can fall on either
+#: side of the next SYNC: 31.2 % on one run, 37.1 % on the next); the golden file keeps the
+#: emulator's own account of the wire instead (``wire``: deterministic in lockstep)
+_FRAMES_LOG_ORDER = ("bus_load",)
 
 
 def report_figures(report: Mapping[str, Any]) -> dict[str, Any]:
@@ -115,15 +122,16 @@ def report_figures(report: Mapping[str, Any]) -> dict[str, Any]:
         "cycles": report["cycles"],
         "metrics": report["metrics"],
         "estimator": report["estimator"],
-        "bus_load_pct": report["bus_load_pct"],
         "deadline_misses": report["deadline_misses"],
         "missing_frames": report["missing_frames"],
-        "frames_log": {
-            k: log[k] for k in ("frames", "sync", "cycles_not_fitting", "tpdo_per_node")
-        },
+        # (not its cycles_not_fitting: the grouping by SYNC, see _FRAMES_LOG_ORDER; the wire's own
+        # count is under "wire")
+        "frames_log": {k: log[k] for k in ("frames", "sync", "tpdo_per_node")},
         "drive_scaling": report["drive_scaling"],
         "verdicts": [
-            v for v in report["verdicts"] if not any(w in v["target"] for w in _WALL_CLOCK)
+            v
+            for v in report["verdicts"]
+            if not any(w in v["target"] for w in (*_WALL_CLOCK, *_FRAMES_LOG_ORDER))
         ],
         "offline_metrics": (report.get("offline") or {}).get("metrics"),
         "offline_estimator": (report.get("offline") or {}).get("estimator"),
@@ -141,10 +149,17 @@ def run_case(case: Case, out: Path) -> dict[str, Any]:
     if not (out / "report.json").exists():
         raise RuntimeError(f"{case.name}: no report (exit {done.returncode}):\n{done.stderr}")
     report = json.loads((out / "report.json").read_text())
+    wire = json.loads((out / "truth.npz.json").read_text())
     return {
         "exit": done.returncode,
         "frames": frame_digests(out / "frames.blf"),
         "figures": report_figures(report),
+        # the emulator's account of the wire, cycle by cycle (its modelled bits per SYNC cycle)
+        "wire": {
+            "cycles": wire["cycles"],
+            "bits_sha256": hashlib.sha256(json.dumps(wire["bits"]).encode()).hexdigest(),
+            "cycles_not_fitting": wire["cycles_not_fitting"],
+        },
     }
 
 

@@ -249,6 +249,8 @@ class ObjectStore(LocalNode):
             if var is None:
                 raise SdoAbortedError(ABORT_NO_SUBINDEX)
             return var
+        if subindex != 0:  # a plain variable has sub-index 0 only (CiA 301: 0x06090011)
+            raise SdoAbortedError(ABORT_NO_SUBINDEX)
         return obj
 
     # LocalNode uses this for every access; arrays must not invent sub-indices.

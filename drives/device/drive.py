@@ -16,7 +16,10 @@ Profile behaviour (CiA 402):
 * modes 0x6060 / 0x6061: 10 CST, 9 CSV, 8 CSP (0x6502 = 0x380), and 0 (no mode: enabled, no
   torque); another value is refused (0x06090030);
 * targets beyond their limits are clamped and bit 11 set while in OPERATION ENABLED: 0x6071 to
-  +-0x6072, 0x60FF to +-0x607F, 0x607A to the software limits 0x607D;
+  +-0x6072, 0x60FF to +-0x607F, 0x607A to the software limits 0x607D; in CST, as common drives
+  do, no torque outward at or beyond a software limit 0x607D (position actual 0x6064 at or past
+  it, torque toward it) nor beyond 0x607F (velocity actual 0x606C past it, torque along it):
+  the target torque is cut to 0 and bit 11 set;
 * bit 10 target reached: CSP |0x607A - 0x6064| <= 0x6067, CSV |0x60FF - 0x606C| <= 0x606D, CST
   not defined (0); while stopping (halt, quick stop, fault reaction): at standstill
   (|0x606C| <= 0x606F);
@@ -37,7 +40,11 @@ Profile behaviour (CiA 402):
   is on;
 * 0x2001 fault injection (manufacturer specific, write-only): a non-zero CiA 402 error code is a
   fault cause as if the power stage had detected it, 0 removes the cause (the master still has
-  to reset the fault). It lets a master or a test exercise the fault path over the bus.
+  to reset the fault). It lets a master or a test exercise the fault path over the bus;
+* 0x2002 clock mode (manufacturer specific, UNSIGNED8, read-only;
+  :data:`drives.objects.CLOCK_MODES`): 0 the drive runs on the wall clock, 1 on simulated time
+  advanced by SYNC (lockstep). A power-on parameter (the emulator sets it), so that a master can
+  refuse a partner on the other clock.
 """
 
 from __future__ import annotations
@@ -184,6 +191,12 @@ class Cia402Drive(CanopenNode):
         """0x6041 as last computed."""
         return int(self._values[(0x6041, 0)])
 
+    def inject_fault(self, code: int, now: float) -> None:
+        """What a write of ``code`` to 0x2001 does, from the drive's own side (a fault plan's
+        ``drive_fault``): a non-zero CiA 402 error code is a fault cause (EMCY, 0x603F, FAULT by
+        0x605E), 0 removes the cause (the fault stays until reset)."""
+        self._app_written(0x2001, 0, int(code), now)
+
     # ------------------------------------------------------------ profile hooks
     def _app_reset(self) -> None:
         self._state = S.NOT_READY_TO_SWITCH_ON
@@ -309,7 +322,16 @@ class Cia402Drive(CanopenNode):
         torque = max(-max_torque, min(max_torque, v[(0x6071, 0)]))
         max_velocity = v[(0x607F, 0)]
         velocity = max(-max_velocity, min(max_velocity, v[(0x60FF, 0)]))
-        position = max(v[(0x607D, 1)], min(v[(0x607D, 2)], v[(0x607A, 0)]))
+        low, high = v[(0x607D, 1)], v[(0x607D, 2)]
+        position = max(low, min(high, v[(0x607A, 0)]))
+        if mode is M.CYCLIC_SYNCHRONOUS_TORQUE and torque:
+            # CST at a software limit (0x607D) or beyond 0x607F: no torque outward
+            at = v[(0x6064, 0)]
+            speed = v[(0x606C, 0)]
+            if (torque > 0 and (at >= high or speed > max_velocity)) or (
+                torque < 0 and (at <= low or speed < -max_velocity)
+            ):
+                torque = 0
         operating = state is S.OPERATION_ENABLED
         halted = operating and bool(cw & CW_HALT)
         stopping = halted or state is S.QUICK_STOP_ACTIVE or state is S.FAULT_REACTION_ACTIVE

@@ -67,6 +67,8 @@ from drives.device._pdo import (
 )
 from drives.device._store import Key, ObjectStore, Value
 from drives.emcy import (
+    ERR_BUS_OFF_RECOVERED,
+    ERR_CAN_PASSIVE,
     ERR_HEARTBEAT,
     ERR_NMT_STOP,
     ERR_RPDO_LENGTH,
@@ -75,7 +77,14 @@ from drives.emcy import (
     ERR_SYNC_LENGTH,
     ERR_SYNC_TIMEOUT,
 )
-from drives.nmt import BOOTUP_STATE, NMT_COB_ID, NmtCommand, NmtState, heartbeat_cob_id
+from drives.nmt import (
+    BOOTUP_STATE,
+    NMT_COB_ID,
+    NmtCommand,
+    NmtState,
+    heartbeat_cob_id,
+    sync_accepted,
+)
 from drives.objects import eds_path, load_object_dictionary
 from hil.core.errors import ConfigError
 
@@ -173,6 +182,7 @@ class CanopenNode:
         history = od.get(0x1003)
         size = len(history.subindices) - 1 if history is not None else 0
         self._errors = ErrorManager(size, self._emit_emcy)
+        self._tec = 0  # the CAN controller's transmit error counter (ISO 11898-1)
         self._nmt = NmtState.INITIALISING
         #: frames not treated as CANopen services, by reason (29-bit, RTR, wrong length ...).
         self.ignored: Counter[str] = Counter()
@@ -213,6 +223,48 @@ class CanopenNode:
     def value(self, index: int, subindex: int = 0) -> Value:
         """The live value of an object (local access, no SDO, no checks)."""
         return self._values[(index, subindex)]
+
+    def power_on_reset(self, now: float) -> None:
+        """The node resets as at power-on (a reboot): every object back to its power-on value
+        (EDS defaults and ``parameters``, PDO mapping included), the application reset, boot-up
+        message, PRE-OPERATIONAL. What an NMT reset node does, without the NMT command."""
+        self._tec = 0
+        self._reset(True, now)
+
+    # ------------------------------------------------- the CAN controller's error states
+    @property
+    def transmit_error_counter(self) -> int:
+        """The CAN controller's transmit error counter (TEC, ISO 11898-1 fault confinement)."""
+        return self._tec
+
+    def transmit_failed(self, now: float) -> bool:
+        """One of its frames failed on the wire (a CRC error, an error frame): TEC + 8. At 128
+        the controller is error passive (EMCY 0x8120, error register 0x11); above 255 it is bus
+        off: returns True (it then sends nothing until :meth:`bus_off_recovered`)."""
+        self._tec += 8
+        if self._tec > 255:
+            return True
+        if self._tec >= 128:
+            self._errors.raise_error("can:error_passive", ERR_CAN_PASSIVE)
+        return False
+
+    def transmit_succeeded(self) -> None:
+        """One of its frames went through: TEC - 1; below 128 again, error active (the error
+        passive error clears: EMCY 0x0000)."""
+        if self._tec > 0:
+            self._tec -= 1
+        if self._tec < 128:
+            self._errors.clear_error("can:error_passive")
+
+    def bus_off_recovered(self, now: float) -> None:
+        """Back on the bus after bus off (128 x 11 recessive bits seen, or a bus-off window's
+        end): TEC 0, error active; EMCY 0x8140 (error register 0x11), a communication error
+        (its 0x1029 reaction: PRE-OPERATIONAL by default, and the drive's 0x6007) that lasts
+        until the master starts the node again (NMT start: EMCY 0x0000)."""
+        self._tec = 0
+        self._errors.active.pop("can:error_passive", None)
+        self._errors.active.pop("can:bus_off", None)
+        self._communication_error("can:bus_off", ERR_BUS_OFF_RECOVERED, now)
 
     def handle(self, msg: can.Message) -> None:
         """Process one received frame (at the time the injected clock gives)."""
@@ -288,6 +340,9 @@ class CanopenNode:
         if target not in (0, self._id):
             return
         if command == NmtCommand.START:
+            # the master starting it again ends the recovered bus off's communication error
+            # (EMCY 0x0000, error reset); a drive's fault from it (0x6007) can be reset then
+            self._errors.clear_error("can:bus_off")
             self._set_nmt(NmtState.OPERATIONAL, now)
         elif command == NmtCommand.STOP:
             self._set_nmt(NmtState.STOPPED, now)
@@ -485,7 +540,7 @@ class CanopenNode:
     def _on_sync(self, data: bytes | bytearray, now: float) -> None:
         if self._nmt is not NmtState.PRE_OPERATIONAL and self._nmt is not NmtState.OPERATIONAL:
             return
-        if len(data):
+        if not sync_accepted(data):
             self._errors.raise_error("com:sync_length", ERR_SYNC_LENGTH)
             return
         self._errors.clear_error("com:sync_length")

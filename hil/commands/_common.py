@@ -10,18 +10,35 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from hil.core.config import Scenario, Variant, default_scenario_path, load_scenario
+from hil.core.config import (
+    MAX_DURATION_S,
+    BusConfig,
+    Scenario,
+    Variant,
+    default_scenario_path,
+    load_bus_config,
+    load_scenario,
+)
 from hil.core.errors import ConfigError
 from hil.transport.bus import LOCKSTEP_POLL_US
 
 __all__ = [
+    "add_after_argument",
+    "add_bus_config_argument",
     "add_recording_arguments",
     "add_scenario_arguments",
+    "bus_config_of",
     "install_stop_handlers",
     "select_variant",
     "setup_logging",
     "start_child",
+    "wait_for_file",
 ]
+
+#: how often ``--after`` looks for its file (s): the latency it adds to a run's start
+AFTER_POLL_S = 0.005
+
+log = logging.getLogger("hil.commands")
 
 
 def add_scenario_arguments(p: argparse.ArgumentParser, *, default: str = "motor_step") -> None:
@@ -63,27 +80,50 @@ def select_variant(args: argparse.Namespace) -> tuple[Scenario, Variant]:
     else:
         raise ConfigError(f"--variant {args.variant!r}: {scenario.path} has {', '.join(names)}")
     control = variant.control
-    if args.duration is not None:
-        if not args.duration > 0:
-            raise ConfigError(f"--duration (={args.duration}) must be > 0")
-        control = dataclasses.replace(control, duration_s=args.duration)
     if not 0 <= args.poll_us <= 1e6:
         raise ConfigError(f"--poll-us (={args.poll_us}) must be in [0, 1e6] µs")
     if args.rate is not None:
         if not 1 <= args.rate <= 20000:
             raise ConfigError(f"--rate (={args.rate}) must be in [1, 20000] Hz")
         control = dataclasses.replace(control, rate_hz=args.rate)
+        if variant.plant.max_step > control.period_s:
+            raise ConfigError(
+                f"--rate (={args.rate}): plant.max_step (={variant.plant.max_step} s) of "
+                f"{scenario.path} must be at most one control period ({control.period_s} s)"
+            )
+    if args.duration is not None:
+        # at least one control period, at most an hour (NaN and inf fail both)
+        if not control.period_s <= args.duration <= MAX_DURATION_S:
+            raise ConfigError(
+                f"--duration (={args.duration}) must be in [{control.period_s:g}, "
+                f"{MAX_DURATION_S:g}] s (one control period at {control.rate_hz:g} Hz, an hour)"
+            )
+        control = dataclasses.replace(control, duration_s=args.duration)
+    elif args.rate is not None and control.duration_s < control.period_s:
+        raise ConfigError(
+            f"--rate (={args.rate}): control.duration_s (={control.duration_s} s) of "
+            f"{scenario.path} is shorter than one control period"
+        )
     return scenario, dataclasses.replace(variant, control=control)
 
 
 def install_stop_handlers() -> threading.Event:
-    """SIGINT and SIGTERM set the returned event (a clean shutdown, exit 0)."""
+    """SIGINT and SIGTERM set the returned event (a clean shutdown, exit 0).
+
+    Under ``hil run``'s supervisor SIGINT stays ignored (the supervisor stops its children in
+    order) and a SIGTERM that comes from the supervisor's death also arms the orphan's exit
+    (:func:`hil.processes.supervisor.arm_orphan_exit`).
+    """
+    from hil.processes.supervisor import arm_orphan_exit, supervised
+
     stop = threading.Event()
 
     def handler(signum: int, frame: Any) -> None:
         stop.set()
+        arm_orphan_exit()
 
-    signal.signal(signal.SIGINT, handler)
+    if supervised() is None:
+        signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
     return stop
 
@@ -121,3 +161,46 @@ def start_child(
     scenario, variant = select_variant(args)
     spec = BusSpec.parse(args.bus) if args.bus else default_bus_spec()
     return stop, scenario, variant, spec
+
+
+def add_after_argument(p: argparse.ArgumentParser, what: str) -> None:
+    """``--after FILE``: the process gets ready (imports, models) at once, then waits for
+    ``FILE`` before ``what`` (``hil run`` starts its three processes at once this way)."""
+    p.add_argument(
+        "--after",
+        type=Path,
+        metavar="FILE",
+        help=f"get ready at once, then wait for FILE to exist before {what} (hil run starts its "
+        "three processes at once, each waiting for the one before's ready file)",
+    )
+
+
+def wait_for_file(path: Path | None, stop: threading.Event) -> bool:
+    """``--after``: wait until ``path`` exists (True; at once when None) or ``stop`` is set
+    (False, and logged: a signal came first, the process is to exit having done nothing)."""
+    while path is not None and not path.exists():
+        if stop.wait(AFTER_POLL_S):
+            log.info("stopped before %s existed", path)
+            return False
+    return True
+
+
+def add_bus_config_argument(p: argparse.ArgumentParser) -> None:
+    """``--bus-config FILE``: the bus file both sides share (its ``[bus]`` table)."""
+    p.add_argument(
+        "--bus-config",
+        type=Path,
+        metavar="FILE",
+        help="the bus file (a TOML [bus] table: master_node_id, bitrate, nodes, heartbeat_ms, "
+        "identity, on_master_loss, limits, zero_offset, enable_torque_limit); default: the "
+        "scenario's [bus] table, else the bench's",
+    )
+
+
+def bus_config_of(args: argparse.Namespace, scenario: Scenario) -> BusConfig:
+    """The run's bus file: ``--bus-config FILE``, else the scenario's ``[bus]``, else the
+    bench's defaults (see :class:`hil.core.config.BusConfig`)."""
+    path = getattr(args, "bus_config", None)
+    if path is not None:
+        return load_bus_config(path)
+    return scenario.bus if scenario.bus is not None else BusConfig()

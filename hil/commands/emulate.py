@@ -9,14 +9,24 @@ modelled wire bits per cycle, the cycles that would not fit their period).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import os
 from pathlib import Path
 from typing import Any
 
-from hil.commands._common import add_recording_arguments, add_scenario_arguments, start_child
-from hil.core.errors import ConfigError
+from hil.commands._common import (
+    add_after_argument,
+    add_bus_config_argument,
+    add_recording_arguments,
+    add_scenario_arguments,
+    bus_config_of,
+    start_child,
+    wait_for_file,
+)
+from hil.core.errors import ConfigError, HilError
+from hil.results.fault_log import fault_log_path
 from hil.results.rundir import sidecar_path, write_json_atomic
 
 __all__ = ["register"]
@@ -25,15 +35,26 @@ log = logging.getLogger("hil.emulate")
 
 #: = :data:`hil.processes.emulator.SYNC_WATCHDOG_S` (not imported: ``hil --help`` stays light)
 SYNC_WATCHDOG_S = 2.0
+#: = :data:`hil.processes.emulator.LOST_MASTER_LIMIT_S` (what ``hil run`` asks for)
+LOST_MASTER_S = 5.0
 
 
 def register(sub: Any, name: str, help_text: str) -> None:
     p: argparse.ArgumentParser = sub.add_parser(name, help=help_text, description=help_text)
     add_scenario_arguments(p)
+    add_bus_config_argument(p)
     p.add_argument("--truth", type=Path, help="write the true states here (.npz) at exit")
     p.add_argument("--ready-file", type=Path, help="touch this file once the nodes are on the bus")
+    add_after_argument(p, "the nodes boot (the plant built, its compiled step loaded)")
     p.add_argument(
-        "--bitrate", type=float, default=1e6, help="bitrate of the modelled wire (bit/s)"
+        "--process-file",
+        type=Path,
+        help="write how the OS schedules this process (JSON) here once it serves the bus",
+    )
+    p.add_argument(
+        "--bitrate",
+        type=float,
+        help="bitrate of the modelled wire (bit/s; default the bus file's, else 1e6)",
     )
     p.add_argument(
         "--no-pipeline",
@@ -48,24 +69,60 @@ def register(sub: Any, name: str, help_text: str) -> None:
         help="lockstep: wall seconds without SYNC (a power stage on) before simulated time runs "
         f"by itself so the drives react to the lost master (default {SYNC_WATCHDOG_S})",
     )
+    p.add_argument(
+        "--lost-master-s",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="lockstep: stopped with a power stage on (the controller died), run simulated time "
+        "on for at most S seconds so the drives' reaction to the lost master is emulated and "
+        "recorded (default 0: stop at once; hil run asks for "
+        f"{LOST_MASTER_S:g})",
+    )
+    p.add_argument(
+        "--faults",
+        type=Path,
+        metavar="FILE.toml",
+        help="a fault plan ([[faults]] tables) applied after the scenario's (docs/faults.md)",
+    )
+    p.add_argument(
+        "--no-faults",
+        action="store_true",
+        help="apply no fault plan, not even the scenario's own (hil run's fault-free reference "
+        "run)",
+    )
     add_recording_arguments(p)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from hil.core.faults import with_fault_file
     from hil.processes.emulator import Emulator
     from hil.transport.bus import open_bus
 
     stop, scenario, variant, spec = start_child(args, "emulate")
+    bus_config = bus_config_of(args, scenario)
+    if args.bitrate is None:
+        args.bitrate = bus_config.bitrate
+    variant = with_fault_file(variant, args.faults, scenario.name)
+    if args.no_faults:  # hil run's fault-free reference run
+        variant = dataclasses.replace(variant, faults=())
     if not args.bitrate > 0:
         raise ConfigError(f"--bitrate (={args.bitrate}) must be > 0")
+    if not 0 <= args.lost_master_s <= 60:
+        raise ConfigError(f"--lost-master-s (={args.lost_master_s}) must be in [0, 60] s")
     if not 0 < args.sync_watchdog < float("inf"):
         raise ConfigError(
             f"--sync-watchdog (={args.sync_watchdog}) must be a number of seconds > 0"
         )
     with open_bus(spec) as bus:
         emu = Emulator(
-            variant, bus, args.mode, sync_watchdog_s=args.sync_watchdog, poll_us=args.poll_us
+            variant,
+            bus,
+            args.mode,
+            sync_watchdog_s=args.sync_watchdog,
+            poll_us=args.poll_us,
+            bus_config=bus_config,
         )
         emu.pipeline = not args.no_pipeline
         ids = emu.ids
@@ -80,6 +137,10 @@ def run(args: argparse.Namespace) -> int:
 
         def ready() -> None:
             log.info("ready: nodes booted on %s", spec)
+            if args.process_file:  # as it serves the bus (realtime: its SCHED_FIFO granted)
+                from hil.processes.clock import process_settings
+
+                write_json_atomic(args.process_file, process_settings())
             if args.ready_file:
                 info = {
                     "pid": os.getpid(),
@@ -91,9 +152,15 @@ def run(args: argparse.Namespace) -> int:
                 }
                 write_json_atomic(args.ready_file, info)
 
+        if args.truth:
+            emu.record_to(args.truth)
         recording = _recording(args, scenario.name, variant, emu)
+        if not wait_for_file(args.after, stop):  # stopped before it was let go: nothing ran
+            return 0
         try:
             emu.run(stop, on_ready=ready)
+            if args.lost_master_s > 0:  # a clean stop: the drives' reaction to a lost master
+                emu.run_out_lost_master(args.lost_master_s)
         finally:
             loads = emu.bus_loads(args.bitrate)
             late = [k for k, c in enumerate(loads) if not c.fits]
@@ -117,7 +184,12 @@ def run(args: argparse.Namespace) -> int:
                 100 * emu.physics_load,
             )
             if args.truth:
-                emu.write_truth(args.truth)
+                try:
+                    emu.write_truth(args.truth)
+                except OSError as err:  # a full disk: the rows written as it went stay
+                    log.error("truth not written: %s", err)
+                    raise HilError(f"truth not written to {args.truth}: {err}") from err
+                emu.write_faults(fault_log_path(args.truth))
                 sidecar_path(args.truth).write_text(
                     json.dumps(
                         {

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import threading
 from pathlib import Path
@@ -41,18 +42,48 @@ def register(subparsers: Any, name: str, help_text: str) -> None:
         metavar="S",
         help="longest time a frame stays in memory before it reaches the file (default 0.1 s)",
     )
+    parser.add_argument(
+        "--idle",
+        action="store_true",
+        help="run at SCHED_IDLE (else nice 19) until stopped: the CPU is the bench's first "
+        "(frames wait in the kernel's receive buffer, stamped on arrival); the drain at the end "
+        "runs at the normal policy",
+    )
+    parser.add_argument(
+        "--nice", type=int, default=0, metavar="N", help="run at this nice value (default 0)"
+    )
+    parser.add_argument(
+        "--process-file",
+        type=Path,
+        metavar="PATH",
+        help="write how the OS schedules this process (JSON) here once it runs",
+    )
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     """Record until SIGINT/SIGTERM; exit 0 after a clean stop."""
+    from hil.processes.clock import idle_priority, normal_priority, process_settings
+    from hil.processes.supervisor import arm_orphan_exit, supervised
+    from hil.results.rundir import write_json_atomic
+
     spec = BusSpec.parse(args.bus) if args.bus else default_bus_spec()
     stop = threading.Event()
+    if args.nice:
+        os.setpriority(os.PRIO_PROCESS, 0, args.nice)
+    if args.idle:
+        print(f"hil record: scheduled at {idle_priority()}", flush=True)
+    if args.process_file:
+        write_json_atomic(args.process_file, process_settings())
 
     def on_signal(signum: int, frame: object) -> None:
         stop.set()
+        normal_priority()  # the drain of what is queued must not wait for an idle machine
+        arm_orphan_exit()
 
-    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    # under a supervisor SIGINT stays ignored: the supervisor stops the recorder last
+    signals = (signal.SIGTERM,) if supervised() is not None else (signal.SIGINT, signal.SIGTERM)
+    previous = {sig: signal.signal(sig, on_signal) for sig in signals}
 
     def on_ready() -> None:
         print(f"hil record: ready, listening on {spec}, writing {args.out}", flush=True)

@@ -1,6 +1,7 @@
 """``hil report RUN_DIR [--scenario PATH]``: rebuild a run's report and plots from its files.
 
-A bus run's directory (``hil run``) describes itself in ``run.json`` (scenario path, variant,
+A bus run's directory (``hil run``, or ``hil control --run-dir`` for the controller alone: no
+truth, no frames log) describes itself in ``run.json`` (scenario path, variant,
 mode, bus, the ``--duration``/``--rate`` overrides, the supervisor's outcome); ``report.json``,
 ``report.md``, ``bus_load_per_cycle.npy`` and ``plots/`` are rebuilt from ``control.npz``,
 ``control.json``, ``truth.npz``, ``frames.blf``, ``offline.json`` and ``offline_trace.npz``.
@@ -122,6 +123,7 @@ def _rebuild_bus_run(
         bus=str(described.get("bus", "")),
         failure=described.get("failure"),
         exit_codes=described.get("exit_codes") or {},
+        controller_only=bool(described.get("controller_only")),
     )
     report["run_dir"] = str(run_dir)
     return report

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import signal
 import sys
 import threading
 import time
@@ -21,13 +22,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from hil.commands._common import add_scenario_arguments, select_variant
+from hil.commands._common import add_bus_config_argument, add_scenario_arguments, select_variant
+from hil.commands.emulate import LOST_MASTER_S
+from hil.core.config import Variant
+from hil.core.errors import ConfigError
+from hil.core.faults import check_mode, check_targets, with_fault_file
 from hil.processes.supervisor import Child
 from hil.results.rundir import (
     CONTROL,
     FRAMES_LOG,
     PROGRESS,
     TRUTH,
+    process_file,
     process_log,
     ready_file,
     recording_file,
@@ -39,8 +45,21 @@ __all__ = ["RunPlan", "register"]
 def register(sub: Any, name: str, help_text: str) -> None:
     p: argparse.ArgumentParser = sub.add_parser(name, help=help_text, description=__doc__)
     add_scenario_arguments(p)
+    add_bus_config_argument(p)
     p.add_argument(
         "--out", type=Path, help="run directory (default: runs/<scenario>-<mode>-<time>)"
+    )
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="--out may hold an earlier run: its files are removed first (without it, an --out "
+        "that is not empty is refused)",
+    )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="realtime: run even while another realtime run holds this machine (the figures of "
+        "both suffer)",
     )
     p.add_argument(
         "--no-offline", action="store_true", help="skip the offline run beside the bus run"
@@ -63,6 +82,33 @@ def register(sub: Any, name: str, help_text: str) -> None:
         "--viewer-url",
         help="stream live to this already running viewer or rerun server instead "
         "(rerun+http://127.0.0.1:PORT/proxy); no viewer is spawned",
+    )
+    p.add_argument(
+        "--exact-channel",
+        action="store_true",
+        help="--bus loopback:NAME: use exactly the channel NAME (without it, a fresh channel "
+        "loopback:NAME-<random> per run, so that runs never hear each other); for another tool "
+        "that waits on a known channel. Other interfaces are always used as given",
+    )
+    p.add_argument(
+        "--junit",
+        type=Path,
+        metavar="FILE",
+        help="also write the verdicts as JUnit XML here: one testcase per verdict (and a "
+        "run_outcome testcase when the run failed), for a CI's test report",
+    )
+    p.add_argument(
+        "--faults",
+        type=Path,
+        metavar="FILE.toml",
+        help="a fault plan ([[faults]] tables), applied after the scenario's own: in the "
+        "emulator's nodes, drives and plant, never in the controller (docs/faults.md)",
+    )
+    p.add_argument(
+        "--no-reference",
+        action="store_true",
+        help="with a fault plan: skip the fault-free lockstep run of the same scenario and "
+        "variant that the report sets beside the run (RUN_DIR/reference_run)",
     )
     p.add_argument("--json", action="store_true", help="print report.json on stdout")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -87,6 +133,12 @@ class RunPlan:
     recording_id: str | None = None
     #: stream the recording live to the viewer at this URL as well
     viewer_url: str | None = None
+    #: the bus file both the emulator and the controller read (None: the scenario's [bus])
+    bus_config: Path | None = None
+    #: ``--faults``: a fault plan for the emulator only (the controller never sees it)
+    faults: Path | None = None
+    #: the emulator applies no fault plan at all, not even the scenario's (the reference run)
+    no_faults: bool = False
 
     def recording_args(self, role: str) -> list[str]:
         """``--rrd RUN_DIR/<role>.rrd --recording-id ID [--viewer URL]``, or nothing."""
@@ -106,6 +158,8 @@ class RunPlan:
             "duration_s": self.duration,
             "rate_hz": self.rate,
             "recording_id": self.recording_id,
+            "bus_config": None if self.bus_config is None else str(self.bus_config.resolve()),
+            "faults": None if self.faults is None else str(Path(self.faults).resolve()),
         }
 
     def common(self) -> list[str]:
@@ -118,6 +172,8 @@ class RunPlan:
             args += ["--rate", repr(self.rate)]
         if self.poll_us is not None:
             args += ["--poll-us", repr(self.poll_us)]
+        if self.bus_config is not None:
+            args += ["--bus-config", str(self.bus_config.resolve())]
         return args
 
     def children(self) -> tuple[Child, Child, Child]:
@@ -133,9 +189,13 @@ class RunPlan:
                 "record",
                 *("--bus", self.bus, "--out", str(out / FRAMES_LOG)),
                 *("--ready-file", str(out / ready_file("recorder"))),
+                # the recorder must not take the CPU from the emulator and the controller: in
+                # realtime (they are SCHED_FIFO) it runs at SCHED_IDLE; in lockstep (they poll
+                # the bus, the cores are busy) at nice 10, as idle it would starve
+                *(("--idle",) if self.mode == "realtime" else ("--nice", "10")),
+                *("--process-file", str(out / process_file("recorder"))),
             ],
             out / process_log("recorder"),
-            nice=10,  # the recorder must not take the CPU from the emulator and the controller
             ready_file=out / ready_file("recorder"),
         )
         emulator = Child(
@@ -145,10 +205,17 @@ class RunPlan:
                 "emulate",
                 *self.common(),
                 *("--truth", str(out / TRUTH), "--ready-file", str(out / ready_file("emulator"))),
+                *("--process-file", str(out / process_file("emulator"))),
+                # lockstep: a controller that dies leaves the drives' reaction to emulate
+                *("--lost-master-s", repr(LOST_MASTER_S)),
+                *("--after", str(out / ready_file("recorder"))),
+                *(("--faults", str(self.faults)) if self.faults is not None else ()),
+                *(("--no-faults",) if self.no_faults else ()),
                 *self.recording_args("emulator"),
             ],
             out / process_log("emulator"),
             ready_file=out / ready_file("emulator"),
+            waits_for=out / ready_file("recorder"),
         )
         controller = Child(
             "controller",
@@ -157,10 +224,13 @@ class RunPlan:
                 "control",
                 *self.common(),
                 *("--out", str(out / CONTROL), "--progress", str(out / PROGRESS)),
+                *("--after", str(out / ready_file("emulator"))),
+                *("--process-file", str(out / process_file("controller"))),
                 *self.recording_args("controller"),
                 *self.extra_control,
             ],
             out / process_log("controller"),
+            waits_for=out / ready_file("emulator"),
         )
         return recorder, emulator, controller
 
@@ -180,13 +250,38 @@ def run(args: argparse.Namespace) -> int:
         write_json,
     )
     from hil.results.summary import format_run_summary
-    from hil.transport.bus import BusSpec, run_bus_spec
+    from hil.transport.bus import BusSpec, default_bus_spec, run_bus_spec
     from plant_emulator.build import build_plant
 
+    started = time.monotonic()
     scenario, variant = select_variant(args)
-    spec = run_bus_spec(BusSpec.parse(args.bus) if args.bus else None)
+    if args.bus_config is not None:  # a bad bus file is named before any process starts
+        from hil.commands._common import bus_config_of
+        from hil.processes.bus_plan import NodeIds
+
+        mech = build_plant(variant.plant).mechanism
+        NodeIds.for_mechanism(
+            bus_config_of(args, scenario), mech.joint_names, mech.actuated, mech.passive
+        )
+    variant = with_fault_file(variant, args.faults, scenario.name)
+    wrong_mode = check_mode(variant.faults, args.mode)
+    if wrong_mode:  # a stall in lockstep, an overrun in realtime: refused before anything runs
+        raise ConfigError("; ".join(wrong_mode))
+    asked = BusSpec.parse(args.bus) if args.bus else None
+    if args.exact_channel:  # the channel as given (or the default bus itself), not a fresh one
+        spec = asked if asked is not None else default_bus_spec()
+    else:
+        spec = run_bus_spec(asked)
     out = args.out or Path("runs") / f"{scenario.name}-{args.mode}-{time.strftime('%Y%m%d-%H%M%S')}"
-    out.mkdir(parents=True, exist_ok=True)
+    if args.mode == "realtime":  # one realtime run at a time on this machine (exit 2 else)
+        from hil.processes.supervisor import realtime_lock
+
+        lock = realtime_lock(str(out), force=args.force)
+        if lock is None:
+            print(
+                "hil run: --force: another realtime run is running on this machine", file=sys.stderr
+            )
+    _prepare_out(out, overwrite=args.overwrite)
     rid = None
     viewer_url = None
     if not args.no_recording:
@@ -201,9 +296,12 @@ def run(args: argparse.Namespace) -> int:
     # the report (the bus processes build their own: the emulator its plant, the controller its
     # design model and law)
     plant = build_plant(variant.plant)
-    if not args.no_offline:
+    _check_fault_targets(variant, plant)
+    t_offline = time.monotonic()
+    if not args.no_offline:  # the offline run is fault-free (the plan is the emulator's)
         offline, runs = simulate(
-            dataclasses.replace(scenario, variants=(variant,)), plants={variant.name: plant}
+            dataclasses.replace(scenario, variants=(dataclasses.replace(variant, faults=()),)),
+            plants={variant.name: plant},
         )
         write_json(out / OFFLINE_REPORT, offline)
         run = runs[variant.name]
@@ -219,6 +317,7 @@ def run(args: argparse.Namespace) -> int:
                 rid=rid,
                 viewer_url=viewer_url,
             )
+    offline_s = time.monotonic() - t_offline if not args.no_offline else None
     plan = RunPlan(
         scenario=scenario.path if args.scenario else default_scenario_path(args.default_scenario),
         variant=variant.name,
@@ -230,13 +329,16 @@ def run(args: argparse.Namespace) -> int:
         poll_us=args.poll_us,
         recording_id=rid,
         viewer_url=viewer_url,
+        bus_config=args.bus_config,
+        faults=args.faults,
     )
     sup = Supervisor(
         *plan.children(),
         run_json=out / RUN_JSON,
-        described=plan.describe(),
+        described={**plan.describe(), "offline_s": offline_s},
         progress_file=out / PROGRESS,
         progress=not args.quiet and sys.stderr.isatty(),
+        stalls=_stalls(variant, out),
     )
     # the report's plotting modules load while the run goes (this process only watches it), so
     # that the report is out sooner after the run ends
@@ -244,27 +346,176 @@ def run(args: argparse.Namespace) -> int:
         target=importlib.import_module, args=("hil.results.plots",), daemon=True
     )
     warm.start()
-    sup.run()
-    warm.join()
-    report = build_report(
-        out,
-        scenario,
-        variant,
-        plant,
-        mode=args.mode,
-        bus=str(spec),
-        failure=sup.failure,
-        exit_codes=sup.exit_codes,
-    )
+    from hil.processes.clock import process_settings
+    from hil.results.rundir import write_json_atomic
+
+    write_json_atomic(out / process_file("supervisor"), process_settings())
+    # the channel before the processes start: another tool (a logger, a master) can join the bus
+    print(f"hil run: bus {spec}, run directory {out}", file=sys.stderr, flush=True)
+    # SIGINT (Ctrl-C), SIGTERM and SIGHUP stop the run alike, and the report is still written; a
+    # second one kills the children at once (Supervisor.interrupt)
+    active = [sup]  # the supervisor a signal goes to: the run's, then the reference run's
+    previous = {
+        sig: signal.signal(sig, lambda signum, frame: active[-1].interrupt(signum))
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+    }
+    try:
+        sup.run()
+        warm.join()
+        phases = {}
+        if variant.faults and not args.no_reference and not sup.signals:
+            t_reference = time.monotonic()
+            _reference_run(plan, scenario, variant, plant, quiet=args.quiet, active=active)
+            phases["reference_run"] = time.monotonic() - t_reference
+        report = build_report(
+            out,
+            scenario,
+            variant,
+            plant,
+            mode=args.mode,
+            bus=str(spec),
+            failure=sup.failure,
+            exit_codes=sup.exit_codes,
+            phases=phases,
+        )
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     report["run_dir"] = str(out)
+    if args.junit is not None:
+        from hil.results.junit import write_junit
+
+        write_junit(args.junit, report, duration_s=time.monotonic() - started)
     if args.json:
         json.dump(report, sys.stdout, allow_nan=False)
         sys.stdout.write("\n")
     else:
         print(format_run_summary(report))
+    if report.get("not_written"):
+        print(
+            f"hil run: error: report not written in full: {report['not_written']}", file=sys.stderr
+        )
     if report["outcome"] != "ok":
         return 1
     return 3 if report.get("spec_failed") else 0
+
+
+def _stalls(variant: Variant, out: Path) -> Any:
+    """The plan's ``stall`` faults as :class:`~hil.processes.supervisor.ControllerStalls` (None
+    when it has none): this process stops and continues the controller process at their wall
+    times; the controller is never told."""
+    from hil.processes.supervisor import ControllerStalls
+    from hil.results.rundir import STALLS
+
+    windows = [
+        (f.index, f.at_s, float(f.duration_s))
+        for f in variant.faults
+        if f.kind == "stall" and f.duration_s is not None
+    ]
+    return ControllerStalls(windows, out / PROGRESS, out / STALLS) if windows else None
+
+
+def _reference_run(
+    plan: RunPlan,
+    scenario: Any,
+    variant: Variant,
+    plant: Any,
+    *,
+    quiet: bool,
+    active: list[Any],
+) -> None:
+    """The fault-free lockstep run of the same scenario and variant, into
+    ``RUN_DIR/reference_run`` (its own report.json, without plots and without recording): the
+    report of the run sets its figures beside this one's (``reference``). Lockstep on the run's
+    bus where the run was lockstep, else on a fresh default (virtual) bus: a realtime run's bus
+    may be a physical one, where lockstep has no place."""
+    import dataclasses
+
+    from hil.processes.supervisor import Supervisor
+    from hil.results.report import build_report
+    from hil.results.rundir import PROGRESS, REFERENCE_RUN, RUN_JSON
+    from hil.transport.bus import run_bus_spec
+
+    out = plan.out / REFERENCE_RUN
+    out.mkdir(parents=True, exist_ok=True)
+    bus = plan.bus if plan.mode == "lockstep" else str(run_bus_spec(None))
+    ref = dataclasses.replace(
+        plan,
+        mode="lockstep",
+        bus=bus,
+        out=out,
+        poll_us=None,
+        faults=None,
+        no_faults=True,
+        recording_id=None,
+        viewer_url=None,
+        extra_control=[],
+    )
+    print(f"hil run: fault-free reference run (lockstep) in {out}", file=sys.stderr, flush=True)
+    sup = Supervisor(
+        *ref.children(),
+        run_json=out / RUN_JSON,
+        described=ref.describe(),
+        progress_file=out / PROGRESS,
+        progress=not quiet and sys.stderr.isatty(),
+    )
+    active.append(sup)
+    sup.run()
+    build_report(
+        out,
+        scenario,
+        dataclasses.replace(variant, faults=()),
+        plant,
+        mode="lockstep",
+        bus=bus,
+        failure=sup.failure,
+        exit_codes=sup.exit_codes,
+        plots=False,
+    )
+
+
+def _check_fault_targets(variant: Variant, plant: Any) -> None:
+    """The plan's node ids and joints exist on the plant (ConfigError, exit 2, before any
+    process starts)."""
+    from hil.processes.bus_plan import NodeIds
+
+    mech = plant.mechanism
+    ids = NodeIds.for_plant(len(mech.actuated), len(mech.passive))
+    problems = check_targets(
+        variant.faults, [*ids.drives, *ids.encoders], mech.joint_names, drive_ids=ids.drives
+    )
+    if problems:
+        raise ConfigError("; ".join(problems))
+
+
+def _prepare_out(out: Path, *, overwrite: bool) -> None:
+    """Create the run directory; one that is not empty is refused (its earlier run's figures
+    would pass for this run's), unless ``overwrite``: then the earlier run's files go first.
+
+    Raises
+    ------
+    ConfigError
+        ``out`` is not empty (without ``overwrite``), holds what is not a run's file (with it),
+        or is not a directory.
+    """
+    from hil.core.errors import ConfigError
+    from hil.results.rundir import clear_run_dir
+
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: is not a directory")
+    if out.is_dir() and any(out.iterdir()):
+        if not overwrite:
+            raise ConfigError(
+                f"--out {out}: not empty (an earlier run's files would pass for this run's); "
+                "give --overwrite to replace that run, or another --out"
+            )
+        foreign = clear_run_dir(out)
+        if foreign:
+            raise ConfigError(
+                f"--out {out}: not a run directory (it holds {', '.join(foreign[:5])}"
+                f"{', ...' if len(foreign) > 5 else ''}); --overwrite clears only a run's files"
+            )
+    out.mkdir(parents=True, exist_ok=True)
 
 
 def _record_offline(

@@ -13,6 +13,9 @@
 ``missing_frames_max``         TPDOs that did not arrive in their cycle (bus runs)
 ``bus_load_mean_pct_max``      modelled mean bus load (%) (bus runs)
 ``bus_load_peak_pct_max``      modelled load of the busiest cycle (%) (bus runs)
+``recovered_within_s``         every incident recovered within this (s) after it was detected
+                               (bus runs; ``[control] on_fault = "recover"``: the report's
+                               ``recovered`` entries; an incident not recovered fails it)
 ============================== ==============================================================
 """
 
@@ -24,19 +27,34 @@ from typing import Any
 
 from hil.core.errors import ConfigError
 
-__all__ = ["SPEC_KEYS", "check_spec", "verdicts"]
+__all__ = [
+    "RECORD_TARGETS",
+    "SPEC_KEYS",
+    "WINDOW_TARGETS",
+    "check_spec",
+    "slowest_recovery",
+    "verdicts",
+]
 
-SPEC_KEYS = (
+#: targets on a figure of the run's records (a run without records cannot show them)
+RECORD_TARGETS = (
     "overshoot_pct_max",
     "rise_time_s_max",
     "settling_time_s_max",
     "steady_state_error_pct_max",
     "balance_within_s",
     "tracking_rms_error_m_max",
+)
+#: record targets that need the run to last their limit (s)
+WINDOW_TARGETS = ("settling_time_s_max", "balance_within_s")
+
+SPEC_KEYS = (
+    *RECORD_TARGETS,
     "deadline_misses_max",
     "missing_frames_max",
     "bus_load_mean_pct_max",
     "bus_load_peak_pct_max",
+    "recovered_within_s",
 )
 
 _STEP = {
@@ -107,6 +125,9 @@ def verdicts(spec: Mapping[str, float], report: Mapping[str, Any]) -> list[dict[
                             key, limit, m.get("rms_error_m"), f"{m['variant']} tip rms_error_m"
                         )
                     )
+        elif key == "recovered_within_s":
+            if isinstance(report.get("incidents"), list):
+                out.append(_verdict(key, limit, slowest_recovery(report), "incidents recovered"))
         elif key in _RUN:
             path = _RUN[key]
             found: Any = report
@@ -115,3 +136,13 @@ def verdicts(spec: Mapping[str, float], report: Mapping[str, Any]) -> list[dict[
             if path[0] in report:
                 out.append(_verdict(key, limit, found, ".".join(path)))
     return out
+
+
+def slowest_recovery(report: Mapping[str, Any]) -> float | None:
+    """The longest time from an incident to its recovery (s) of a report's ``incidents`` and
+    ``recovered`` entries: 0.0 without incidents, None where an incident was not recovered."""
+    incidents = report.get("incidents") or []
+    after = {r["incident"]: float(r["after_s"]) for r in report.get("recovered") or []}
+    if any(i not in after for i in range(len(incidents))):
+        return None
+    return max(after.values(), default=0.0)

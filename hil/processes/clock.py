@@ -19,6 +19,9 @@ __all__ = [
     "FixedRateClock",
     "RealtimeSettings",
     "SimClock",
+    "idle_priority",
+    "normal_priority",
+    "process_settings",
     "realtime_settings",
     "restore_settings",
 ]
@@ -142,3 +145,50 @@ def restore_settings(got: RealtimeSettings) -> None:
     if got.sched_fifo and hasattr(os, "sched_setscheduler"):
         with contextlib.suppress(OSError):
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+#: the scheduling policies by number (``os.sched_getscheduler``)
+_POLICIES = {
+    getattr(os, name): name.removeprefix("SCHED_").lower()
+    for name in ("SCHED_OTHER", "SCHED_FIFO", "SCHED_RR", "SCHED_BATCH", "SCHED_IDLE")
+    if hasattr(os, name)
+}
+
+
+def process_settings() -> dict[str, object]:
+    """How the OS schedules the calling thread now: ``policy`` (``other``, ``fifo``, ``rr``,
+    ``batch``, ``idle``), ``priority`` (the realtime priority, 0 for the others), ``nice`` and
+    ``affinity`` (the CPUs it may run on), with the ``pid``; what the report lists per process."""
+    out: dict[str, object] = {"pid": os.getpid()}
+    try:
+        out["policy"] = _POLICIES.get(os.sched_getscheduler(0), "unknown")
+        out["priority"] = os.sched_getparam(0).sched_priority
+    except (OSError, AttributeError):
+        out["policy"], out["priority"] = None, None
+    out["nice"] = os.getpriority(os.PRIO_PROCESS, 0)
+    try:
+        out["affinity"] = sorted(os.sched_getaffinity(0))
+    except (OSError, AttributeError):
+        out["affinity"] = None
+    return out
+
+
+def normal_priority() -> None:
+    """Back from :func:`idle_priority`'s SCHED_IDLE to SCHED_OTHER (the nice value stays): a
+    recorder that drains its socket at the end must not wait for the machine to be idle."""
+    with contextlib.suppress(OSError, AttributeError):
+        if os.sched_getscheduler(0) == os.SCHED_IDLE:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+def idle_priority() -> str:
+    """Take the CPU only when nothing else wants it: SCHED_IDLE, else nice 19 (the recorder,
+    whose frames wait in the kernel's receive buffer, stamped on arrival). Returns what it got
+    (``idle`` or ``nice 19``)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        return "idle"
+    except (OSError, AttributeError):
+        with contextlib.suppress(OSError):
+            os.setpriority(os.PRIO_PROCESS, 0, 19)
+        return "nice 19"

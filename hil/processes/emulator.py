@@ -27,7 +27,10 @@ would cost the loop more than the physics itself). The nodes' services and the p
 millisecond in between.
 
 In both, the plant is held at its initial position until every drive is in OPERATION ENABLED; the
-first SYNC after that is t = 0 (as a real rig is held by a fixture until its drives hold it).
+first SYNC after that is t = 0 (as a real rig is held by a fixture until its drives hold it). A
+master that resets the nodes after that (NMT reset node or communication: a new master, or the
+same one again) has the plant held again at its initial state, and the truth rows start again
+from t = 0; the lost-master watchdog waits for that master's first SYNC.
 While held, the drives see it at rest (velocity and torque 0, so a stop completes at once); the
 scenario's initial velocity is the state at t = 0.
 
@@ -35,6 +38,21 @@ Between SYNCs the drives apply their :class:`~drives.process_image.DriveCommand`
 they are, CSV/CSP through the drive's own loops (:mod:`plant_emulator.drive_loops`, tuned to the
 inertia each drive sees at the initial pose), evaluated at every physics sub-step, braking ramps
 likewise; a drive whose power stage is off applies nothing.
+
+A fault plan (``[[faults]]``, ``--faults``; :mod:`hil.processes.faults`) acts here and nowhere
+else: at each SYNC after the release, before the nodes serve it, its faults start and end (a drive
+fault through the drive's 0x2001 path, encoder faults in what the nodes sample, a reboot, a crash:
+the node then neither hears, sends nor ticks; a bus-off node likewise), and a load torque enters
+every integrated interval that starts in its window; the wire faults lose (drop), corrupt and
+delay frames to and from the nodes. Without a plan the hooks cost an attribute test per SYNC.
+
+Lockstep timing (:mod:`hil.processes.lockstep_wire`): each SYNC's burst (the frames of the
+services due at its time, then the nodes' answers) goes out in the order and the cycle the wire
+model gives (arrival = send time + wire time at the bus file's bitrate + injected delay; after the
+master's TPDO deadline: late), ended by the end-of-cycle frame
+(:mod:`hil.transport.end_of_cycle`) with the late frames after it; the master's RPDOs leave
+``[control] compute_us`` (plus the plan's ``overrun`` of the cycle) after its read, and one that
+arrives after the next SYNC is heard after that SYNC has been served (it governs one SYNC later).
 
 Ground truth (true q, q̇, currents, joint torques) never goes on the bus: it is written beside the
 run (``truth.npz``) for scoring estimators and for recordings. It has one row per SYNC from t = 0
@@ -50,6 +68,7 @@ that would not have fitted its period on a real wire.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import threading
@@ -58,21 +77,33 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 import can
 import numpy as np
 
 from drives.cia402 import Cia402State, OperationMode
+from drives.cob_ids import NMT as NMT_COB_ID
 from drives.cob_ids import SYNC as SYNC_COB_ID
 from drives.device import Cia402Drive, Cia406Encoder
+from drives.device.node import CanopenNode
+from drives.emcy import ERR_MECHANISM_JAMMED
+from drives.nmt import ALL_NODES, NmtCommand, sync_accepted
+from drives.objects import CLOCK_MODE_INDEX, CLOCK_MODES
 from drives.process_image import Actuals, DriveCommand, EncoderActuals
-from hil.core.config import Variant
-from hil.core.errors import ConfigError
+from hil.core.config import BusConfig, Variant
+from hil.core.errors import ConfigError, SingularityError
+from hil.core.faults import LOCKSTEP_ONLY_KINDS
 from hil.processes.bus_plan import NodeIds
 from hil.processes.clock import RealtimeSettings, SimClock, realtime_settings, restore_settings
+from hil.processes.drive_data import ENCODER_RANGE_REVS, drive_parameters, encoder_parameters
+from hil.processes.faults import FaultInjector, frame_class
+from hil.processes.lockstep_wire import LockstepWire
+from hil.results.fault_log import write_fault_log
+from hil.results.rundir import RowsWriter, rows_path
 from hil.transport.bus import LOCKSTEP_POLL_US, recv_polling
 from hil.transport.bus_load import CycleLoad, cycle_loads
+from hil.transport.end_of_cycle import end_of_cycle
 from plant_emulator.build import build_plant, initial_state
 from plant_emulator.drive import IdealTorqueDrive, ServoDrive
 from plant_emulator.drive_loops import (
@@ -95,53 +126,16 @@ __all__ = [
 log = logging.getLogger("hil.emulate")
 
 Mode = Literal["realtime", "lockstep"]
+_S = TypeVar("_S", Actuals, EncoderActuals)
 
-#: revolutions the emulated CiA 406 encoder counts before it wraps (0x6502)
-ENCODER_RANGE_REVS = 2048
+#: the NMT commands with which a master starts: after the release, a new master
+_RESETS = frozenset({int(NmtCommand.RESET_NODE), int(NmtCommand.RESET_COMMUNICATION)})
 #: lockstep: wall seconds without a SYNC, a power stage on, before simulated time runs by itself
 SYNC_WATCHDOG_S = 2.0
 #: realtime: how often the nodes' time-based services run (s)
 TICK_S = 1e-3
-
-
-def drive_parameters(drive: ServoDrive | IdealTorqueDrive) -> dict[Any, Any]:
-    """Power-on values of a drive's scaling objects, as its data sheet would give them."""
-    if isinstance(drive, ServoDrive):
-        rated_mnm = round(drive.rated_torque * 1000)
-        rated_ma = round(drive.rated_current * 1000)
-        max_pm = round(drive.current_limit / drive.rated_current * 1000)
-        num, den = _ratio(drive.gear_ratio)
-        cpr = drive.encoder_cpr
-    else:
-        rated_mnm = round(drive.rated_torque * 1000)
-        rated_ma = 1000
-        max_pm = (
-            32767
-            if math.isinf(drive.torque_limit)
-            else round(drive.torque_limit / drive.rated_torque * 1000)
-        )
-        num, den = 1, 1
-        cpr = drive.encoder_cpr
-    return {
-        0x6075: rated_ma,
-        0x6076: rated_mnm,
-        0x6072: min(max_pm, 32767),
-        (0x608F, 1): cpr,
-        (0x608F, 2): 1,
-        (0x6091, 1): num,
-        (0x6091, 2): den,
-    }
-
-
-def encoder_parameters(cpr: int) -> dict[Any, Any]:
-    return {0x6501: cpr, 0x6502: ENCODER_RANGE_REVS, 0x6001: cpr, 0x6002: cpr * ENCODER_RANGE_REVS}
-
-
-def _ratio(x: float) -> tuple[int, int]:
-    from fractions import Fraction
-
-    f = Fraction(x).limit_denominator(1000)
-    return f.numerator, f.denominator
+#: lockstep, at stop: the most simulated time run on for the drives' reaction to a lost master (s)
+LOST_MASTER_LIMIT_S = 5.0
 
 
 def drive_loop_gains(
@@ -200,6 +194,9 @@ class Emulator:
         Lockstep only: how long a wait for the next frame polls the bus before it sleeps (µs;
         0 sleeps at once). Polling spares the wake-up latency of a sleeping process on every
         frame exchange (see :func:`hil.transport.bus.recv_polling`).
+    bus_config : BusConfig, optional
+        The bus file: the node ids (``[bus.nodes]``, the master's), each node's identity 0x1018,
+        each drive's zero offset (its position 0 is at that joint angle, rad).
 
     Raises
     ------
@@ -216,6 +213,7 @@ class Emulator:
         *,
         sync_watchdog_s: float = SYNC_WATCHDOG_S,
         poll_us: float = LOCKSTEP_POLL_US,
+        bus_config: BusConfig | None = None,
     ) -> None:
         if mode not in ("realtime", "lockstep"):
             raise ConfigError(f"mode (={mode!r}) must be 'realtime' or 'lockstep'")
@@ -231,7 +229,10 @@ class Emulator:
         self.period = variant.control.period_s
         mech = self.plant.mechanism
         #: the node ids it hosts (the bus plan's, :mod:`hil.processes.bus_plan`)
-        self.ids = NodeIds.for_plant(len(mech.actuated), len(mech.passive))
+        self.bus_config = BusConfig() if bus_config is None else bus_config
+        self.ids = NodeIds.for_mechanism(
+            self.bus_config, mech.joint_names, mech.actuated, mech.passive
+        )
         self.sim = SimClock()
         self.now: Callable[[], float] = self.sim if mode == "lockstep" else time.monotonic
         self._t_phys = self.now()
@@ -240,6 +241,10 @@ class Emulator:
         #: SYNCs served since the release (the cycle of the next truth row)
         self.sync_count = 0
         self.truth = _Truth()
+        # the truth as it goes (record_to): the rows file, the rows in it, how often
+        self._rows: RowsWriter | None = None
+        self._flushed = 0
+        self._flush_every = 1 << 62
         self._cycle_frames: list[list[tuple[int, bytes, bool]]] = [[]]
         self._ticks = 0  # lockstep: periods of simulated time so far (node time = ticks·period)
         self._release_tick = 0
@@ -257,15 +262,23 @@ class Emulator:
             drive_loop_gains(d, float(inertia[j]))
             for d, j in zip(self.plant.drives, mech.actuated, strict=True)
         ]
+        #: the fault plan's injector (None: no plan; :mod:`hil.processes.faults`)
+        self.faults = self._fault_injector(variant)
         self.drives: list[Cia402Drive] = []
+        # 0x2002: the clock the drives run on, for a master to refuse a partner on the other one
+        clock_mode = next(code for code, name in CLOCK_MODES.items() if name == mode)
         for k, (nid, d) in enumerate(zip(self.ids.drives, self.plant.drives, strict=True)):
             self.drives.append(
                 Cia402Drive(
                     nid,
                     clock=self.now,
-                    send=self._send,
-                    sample=partial(self._sample_drive, k),
-                    parameters=drive_parameters(d),
+                    send=self._node_send(nid),
+                    sample=self._node_sample(nid, partial(self._sample_drive, k)),
+                    parameters={
+                        **drive_parameters(d),
+                        CLOCK_MODE_INDEX: clock_mode,
+                        **_identity(self.bus_config, mech.joint_names[mech.actuated[k]]),
+                    },
                 )
             )
         cpr = variant.plant.passive_encoder_cpr
@@ -273,14 +286,23 @@ class Emulator:
             Cia406Encoder(
                 nid,
                 clock=self.now,
-                send=self._send,
-                sample=partial(self._sample_encoder, j, cpr),
-                parameters=encoder_parameters(cpr),
+                send=self._node_send(nid),
+                sample=self._node_sample(nid, partial(self._sample_encoder, j, cpr)),
+                parameters={
+                    **encoder_parameters(cpr),
+                    **_identity(self.bus_config, mech.joint_names[j]),
+                },
             )
             for nid, j in zip(self.ids.encoders, mech.passive, strict=True)
         ]
         self.nodes = [*self.drives, *self.encoders]
+        #: every node, up or down (self.nodes: those up, which hear and are ticked)
+        self.all_nodes = list(self.nodes)
+        if self.faults is not None:
+            self.faults.attach(self.nodes)
         self._u = np.zeros(len(self.plant.drives))  # torque commands applied in the last sub-step
+        #: why the mechanism jammed (its model reached a singularity), None while it moves
+        self.jammed: str | None = None
         self._pre: tuple[Any, ...] | None = None
         self._burst: list[can.Message] | None = None
         self._tau_of: FloatArray | None = None  # the state self._tau was computed for
@@ -315,8 +337,120 @@ class Emulator:
             )
             # rated: motor side (N·m), as gear_rated / gear ratio
             self._commanding.append((j, n + j, gear, rad, gear_rated / d.gear_ratio, gains[k]))
+        #: each drive's zero offset (rad, the bus file's): the joint angle at its position 0
+        self._zero = [
+            float(self.bus_config.zero_offset.get(mech.joint_names[j], 0.0)) for j in mech.actuated
+        ]
         self._x_list_of: FloatArray | None = None
         self._x_list: list[float] = []
+        #: lockstep: the wire's timing (None in realtime; hil.processes.lockstep_wire)
+        self._wire = (
+            LockstepWire(
+                period_s=self.period,
+                bitrate=self.bus_config.bitrate,
+                compute_s=variant.control.compute_us * 1e-6,
+                delay_of=None if self.faults is None else self.faults.delay_s,
+                retries_of=None if self.faults is None else self.faults.retries_of,
+            )
+            if mode == "lockstep"
+            else None
+        )
+
+    # -- the fault plan (hil.processes.faults): hooks, no cost without a plan -------------------
+    def _fault_injector(self, variant: Variant) -> FaultInjector | None:
+        if not variant.faults:
+            return None
+        if self.mode == "realtime":  # no wire model in realtime: refused, not ignored
+            wire_only = [f for f in variant.faults if f.kind in LOCKSTEP_ONLY_KINDS]
+            if wire_only:
+                raise ConfigError(
+                    "; ".join(
+                        f"{f.where}.kind: {f.kind!r} acts on the lockstep wire model only "
+                        "(run with --mode lockstep)"
+                        for f in wire_only
+                    )
+                )
+        return FaultInjector(
+            variant.faults,
+            period_s=self.period,
+            drive_ids=self.ids.drives,
+            encoder_ids=self.ids.encoders,
+            joint_names=self.plant.mechanism.joint_names,
+            bitrate=self.bus_config.bitrate,
+        )
+
+    def _node_send(self, nid: int) -> Callable[[can.Message], None]:
+        return self._send if self.faults is None else self.faults.sender(nid, self._send)
+
+    def _node_sample(self, nid: int, sample: Callable[[], _S]) -> Callable[[], _S]:
+        return sample if self.faults is None else self.faults.sampler(nid, sample)
+
+    def _fault_cycle(self) -> None:
+        """The plan at this cycle of the plant (a SYNC, or a period the watchdog runs)."""
+        if self.faults is None or not self.released:
+            return
+        cycle = self.sync_count if not self.free_running else self._ticks - self._release_tick
+        if self.faults.cycle(cycle, self.now()):
+            self.nodes = [n for n in self.all_nodes if n.node_id not in self.faults.silent]
+
+    def _external_torque(self, t_start: float) -> FloatArray | None:
+        """The plan's load on the joints over an interval from ``t_start`` (node clock, s)."""
+        if self.faults is None or not self.released or self.t0 is None:
+            return None
+        return self.faults.external_torque(t_start - self.t0)
+
+    # -- the wire (lockstep timing, wire faults; hil.processes.lockstep_wire) --------------------
+    def _hearing(self, msg: can.Message) -> list[CanopenNode]:
+        """The nodes that hear the SYNC ``msg``: those up, but any a drop fault deafens."""
+        if self.faults is None:
+            return self.nodes
+        return [n for n in self.nodes if not self.faults.lost_to(n.node_id, msg.arbitration_id)]
+
+    def _wire_in(self, msg: can.Message) -> bool:
+        """A frame from the master other than the SYNC: whether its node hears it now (a drop
+        fault may lose it; lockstep: an RPDO that arrives after the next SYNC is heard after
+        that SYNC, :meth:`LockstepWire.due`)."""
+        if msg.is_extended_id:
+            return True
+        cob = msg.arbitration_id
+        node = cob & 0x7F
+        if self.faults is not None and self.faults.lost_to(node, cob):
+            return False
+        if self._wire is None or not self.released or frame_class(cob, from_node=False) != "rpdo":
+            return True
+        heard = self._wire.to_node(msg, node)
+        if not heard and self.faults is not None:
+            self.faults.rpdo_late()
+        return heard
+
+    def _wire_burst(self, burst: list[can.Message]) -> None:
+        """A SYNC's burst onto the bus: realtime as it is; lockstep in the order and the cycle
+        the wire model gives, with the end-of-cycle frame, then the RPDOs held for this SYNC."""
+        send = self.bus.send
+        if self._wire is None:
+            for m in burst:
+                send(m)
+            return
+        faults = self.faults
+        missing = faults is not None and (faults.tpdo_lost > 0 or bool(faults.silent))
+        extra_s = 0.0
+        if faults is not None:
+            self._wire.babble = faults.babbling()
+            babbled = self._wire.babbled
+            extra_s = faults.overrun_s()
+        in_cycle, late = self._wire.burst(
+            self.now(), burst, missing=missing, extra_compute_s=extra_s
+        )
+        if faults is not None and self._wire.babbled != babbled:
+            faults.babbled(self._wire.babbled - babbled)
+        for m in in_cycle:
+            send(m)
+        send(end_of_cycle(len(late)))
+        for m in late:
+            send(m)
+        for m in self._wire.due():
+            for node in self.nodes:
+                node.handle(m)
 
     # -- the plant, as the nodes see it ---------------------------------------------------------
     def _sample_drive(self, k: int) -> Actuals:
@@ -330,13 +464,14 @@ class Emulator:
             # a power stage that is off passes no current, even before the physics steps again
             on = self.drives[k].command.enabled
             tau = self._joint_torque_list()[k] if on else 0.0
-        motor_q, motor_qd = gear * q, gear * qd
+        motor_q, motor_qd = gear * (q - self._zero[k]), gear * qd
         current = tau / (gear * motor_kt) if motor_kt else 0.0
         return Actuals(
             position_inc=math.floor(motor_q / rad + 1e-9),
             velocity_inc_s=round(motor_qd / rad),
             torque_permille=_clip16(round(tau / gear_rated * 1000)),
             current_permille=_clip16(round(current / rated_current * 1000)),
+            fault_code=ERR_MECHANISM_JAMMED if self.jammed else 0,
         )
 
     def _state_list(self) -> list[float]:
@@ -379,7 +514,7 @@ class Emulator:
                 continue
             j, jd, gear, rad, rated, g = self._commanding[k]
             tmax = cmd.max_torque_permille / 1000.0 * rated
-            theta = gear * xs[j]
+            theta = gear * (xs[j] - self._zero[k])
             omega = gear * xs[jd]
             st = loops[k]
             if cmd.stopping:
@@ -401,18 +536,51 @@ class Emulator:
         return out
 
     def _advance(
-        self, x: FloatArray, loops: list[LoopState], dt_total: float
-    ) -> tuple[FloatArray, FloatArray]:
+        self,
+        x: FloatArray,
+        loops: list[LoopState],
+        dt_total: float,
+        external: FloatArray | None = None,
+    ) -> tuple[FloatArray, FloatArray, str | None]:
         """The physics ``dt_total`` seconds on from ``x`` under the drives' commands as they
-        are: returns the new state and the last sub-step's torques (``loops`` is updated)."""
+        are (and the fault plan's ``external`` joint torques, N·m): returns the new state, the
+        last sub-step's torques (``loops`` is updated) and why the mechanism jammed in it, if it
+        did (:meth:`_jammed_at`)."""
         steps = max(1, math.ceil(dt_total / self.plant.max_step - 1e-9))
         h = dt_total / steps
         u = self._u
         powered = [d.command.enabled for d in self.drives]
         for _ in range(steps):
             u = self._torque_cmd(x, loops, h)
-            x = self.plant.step(x, u, h, powered)
-        return x, u
+            try:
+                x = (
+                    self.plant.step(x, u, h, powered)
+                    if external is None
+                    else self.plant.step(x, u, h, powered, external)
+                )
+            except SingularityError as err:
+                return self._jammed_at(x), u, str(err)
+        return x, u, None
+
+    def _jammed_at(self, x: FloatArray) -> FloatArray:
+        """The mechanism's model cannot go on from ``x`` (a singular configuration): it stops
+        there, at rest, as a physical mechanism would at its end stop; :meth:`_jam` then faults
+        every drive. A run ends in a drive fault, never in a crash of the emulator."""
+        n = self.plant.n
+        x = x.copy()
+        x[n : 2 * n] = 0.0
+        return x
+
+    def _jam(self, why: str | None) -> None:
+        """Every drive faults from now on (EMCY ``ERR_MECHANISM_JAMMED``, sampled with the
+        actuals; it cannot be reset) if the period just adopted jammed the mechanism."""
+        if why is None:
+            return
+        if self.jammed is None:
+            log.warning(
+                "mechanism jammed, every drive faults (EMCY 0x%04X): %s", ERR_MECHANISM_JAMMED, why
+            )
+        self.jammed = why
 
     def _integrate_to(self, t: float) -> None:
         """Advance the physics from its time to ``t`` (held at rest until released)."""
@@ -423,7 +591,9 @@ class Emulator:
         if not self.released:
             return
         t_cpu = time.perf_counter()
-        self.x, self._u = self._advance(self.x, self._loops, dt_total)
+        external = self._external_torque(t - dt_total)
+        self.x, self._u, jam = self._advance(self.x, self._loops, dt_total, external)
+        self._jam(jam)
         self.physics_s += time.perf_counter() - t_cpu
         self.simulated_s += dt_total
 
@@ -445,18 +615,20 @@ class Emulator:
         """
         commands = tuple(d.command for d in self.drives)
         loops = [LoopState(st.integral, st.ramp) for st in self._loops]  # deepcopy costs 30 µs
-        x, u = self._advance(self.x, loops, t_next - self._t_phys)
-        self._pre = (commands, t_next, x, u, loops)
+        external = self._external_torque(self._t_phys)
+        x, u, jam = self._advance(self.x, loops, t_next - self._t_phys, external)
+        self._pre = (commands, t_next, x, u, loops, jam)
 
     def _take_precomputed(self, t: float) -> bool:
         pre, self._pre = self._pre, None
         if pre is None or not self.released:
             return False
-        commands, t_pre, x, u, loops = pre
+        commands, t_pre, x, u, loops, jam = pre
         if t_pre != t or commands != tuple(d.command for d in self.drives):
             return False
         self.simulated_s += t - self._t_phys
         self.x, self._u, self._loops, self._t_phys = x, u, loops, t
+        self._jam(jam)
         return True
 
     # -- bus ------------------------------------------------------------------------------------
@@ -474,6 +646,8 @@ class Emulator:
         if not self._take_precomputed(t):
             self._integrate_to(t)
         self.sim.set(t)
+        if self.free_running:
+            self._fault_cycle()
         for node in self.nodes:
             node.tick(t)
         return t
@@ -487,39 +661,101 @@ class Emulator:
         self.truth.tau.append(self._joint_torques().copy())
         self.truth.synced.append(synced)
         self.truth.powered.append([d.command.enabled for d in self.drives])
+        if len(self.truth.t) - self._flushed >= self._flush_every:
+            self._flush_truth()
+
+    def record_to(self, path: Path) -> None:
+        """Write the truth as it goes: every 0.25 s of run time the new rows go to
+        :func:`~hil.results.rundir.rows_path` of ``path`` in one batch, so that a killed emulator
+        leaves all but the last 0.25 s of them; :meth:`write_truth` writes the complete file
+        and removes the rows."""
+        self._rows = RowsWriter(rows_path(path))
+        self._flush_every = max(1, round(0.25 / self.period))
+
+    def _flush_truth(self) -> None:
+        if self._rows is not None:
+            a, b = self._flushed, len(self.truth.t)
+            self._rows.append(self._truth_columns(a, b))
+            self._flushed = b
+
+    def _truth_columns(self, a: int, b: int) -> dict[str, np.ndarray]:
+        """Truth rows ``a`` to ``b`` as arrays (the names of ``truth.npz``)."""
+        n, tr = self.plant.n, self.truth
+        xs = np.array(tr.x[a:b]) if b > a else np.zeros((0, self.plant.n_state))
+        return {
+            "t": np.array(tr.t[a:b], dtype=float),
+            "q": xs[:, :n],
+            "qd": xs[:, n : 2 * n],
+            "current": xs[:, 2 * n :],
+            "tau": np.array(tr.tau[a:b]) if b > a else np.zeros((0, len(self.drives))),
+            "synced": np.array(tr.synced[a:b], dtype=bool),
+            "powered": np.array(tr.powered[a:b], dtype=bool).reshape(-1, len(self.drives)),
+        }
 
     def _on_sync(self, msg: can.Message) -> None:
-        if self.mode == "lockstep":
-            if self.free_running:
-                self.free_running = False
-                log.warning("SYNC again after the watchdog ran: back to lockstep")
-            self._tick_period()
-        else:
-            self._integrate_to(self.now())
-        self._last_sync_wall = time.monotonic()
-        self._free_ticks = 0
-        if not self.released and all(d.state == Cia402State.OPERATION_ENABLED for d in self.drives):
-            self.released = True
-            self.t0 = self.now()
-            self._release_tick = self._ticks
-            self.sync_count = 0
-            log.info("all drives enabled: t = 0 at this SYNC")
-        self._cycle_frames.append([(msg.arbitration_id, bytes(msg.data), msg.is_extended_id)])
+        if not sync_accepted(msg.data):  # the nodes reject it (EMCY 0x8240): time stands still
+            self._cycle_frames[-1].append((msg.arbitration_id, bytes(msg.data), msg.is_extended_id))
+            for node in self.nodes:
+                node.handle(msg)
+            return
         # the nodes answer the SYNC in one burst, sent once all are done: the controller then
-        # wakes once for the cycle's TPDOs instead of once per node (same frames, same order)
+        # wakes once for the cycle's TPDOs instead of once per node (same frames, same order);
+        # in lockstep the frames of the services due at the SYNC's time are in it too
         self._burst = []
         try:
-            for node in self.nodes:
+            if self.mode == "lockstep":
+                if self.free_running:
+                    self.free_running = False
+                    log.warning("SYNC again after the watchdog ran: back to lockstep")
+                self._tick_period()
+            else:
+                self._integrate_to(self.now())
+            self._last_sync_wall = time.monotonic()
+            self._free_ticks = 0
+            if not self.released and all(
+                d.state == Cia402State.OPERATION_ENABLED for d in self.drives
+            ):
+                self.released = True
+                self.t0 = self.now()
+                self._release_tick = self._ticks
+                self.sync_count = 0
+                log.info("all drives enabled: t = 0 at this SYNC")
+            self._cycle_frames.append([(msg.arbitration_id, bytes(msg.data), msg.is_extended_id)])
+            self._fault_cycle()
+            for node in self._hearing(msg):
                 node.handle(msg)
         finally:
             burst, self._burst = self._burst, None
-            for m in burst:
-                self.bus.send(m)
+            self._wire_burst(burst)
         if self.released:
             self._record(self._plant_time(), synced=True)
             self.sync_count += 1
             if self.mode == "lockstep" and self.pipeline:
                 self._precompute((self._ticks + 1) * self.period)
+
+    def _hold_again(self) -> None:
+        """A master resets the nodes after the release: a new master (or the same one starting
+        again). The plant is held again at its initial state until every drive is enabled (its
+        first SYNC after that is t = 0 again, the truth rows start again from t = 0), and the
+        lost-master watchdog waits for its first SYNC (the old master's last one says nothing
+        of the new one's start-up)."""
+        log.info(
+            "NMT reset after the release: a new master; the plant is held again at its initial "
+            "state until every drive is enabled"
+        )
+        self.released = False
+        self.t0 = None
+        self.sync_count = 0
+        self.x = initial_state(self.plant, self.variant.plant)
+        self._u = np.zeros(len(self.plant.drives))
+        self._loops = [LoopState() for _ in self.plant.drives]
+        self._pre = None
+        self._tau_of = None
+        self.jammed = None
+        self._last_sync_wall = None
+        self.free_running = False
+        self._free_ticks = 0
+        self._t_phys = self.now()
 
     def _plant_time(self) -> float:
         if self.mode == "lockstep":
@@ -535,11 +771,22 @@ class Emulator:
         if msg.arbitration_id == SYNC_COB_ID and not msg.is_extended_id and not msg.is_remote_frame:
             self._on_sync(msg)
             return
+        if (
+            self.released
+            and msg.arbitration_id == NMT_COB_ID
+            and not msg.is_extended_id
+            and len(msg.data) == 2
+            and msg.data[0] in _RESETS
+            and (msg.data[1] == ALL_NODES or msg.data[1] in self.ids.all)
+        ):
+            self._hold_again()
         if self.mode == "realtime":
             now = self.now()
             if now - self._t_phys >= self.plant.max_step:  # a step per frame would cost the loop
                 self._integrate_to(now)
         self._cycle_frames[-1].append((msg.arbitration_id, bytes(msg.data), msg.is_extended_id))
+        if (self.faults is not None or self._wire is not None) and not self._wire_in(msg):
+            return
         for node in self.nodes:
             node.handle(msg)
 
@@ -585,6 +832,47 @@ class Emulator:
                 )
                 return False
         return due > max_ticks
+
+    def run_out_lost_master(self, limit_s: float = LOST_MASTER_LIMIT_S) -> int:
+        """Lockstep, when the emulator is stopped with a power stage still on (the controller
+        died, or was killed, without its safe stop): run simulated time on, a period at a time,
+        as :meth:`watchdog` would once the master is seen gone, but at once, so that the drives'
+        configured reaction to the lost master (0x1016, 0x1029, 0x6007, 0x605E) is emulated and
+        recorded (truth rows with ``synced`` False) before the process ends.
+
+        Parameters
+        ----------
+        limit_s : float
+            At most this much simulated time (s) is run on.
+
+        Returns
+        -------
+        int
+            The periods run (0 in realtime, before the release, or with every power stage off).
+        """
+        if self.mode != "lockstep" or not self.released or not self._powered():
+            return 0
+        log.warning(
+            "stopped with a power stage on and no SYNC since t = %.6g s: running simulated time "
+            "on (at most %.3g s) for the drives' reaction to the lost master",
+            self._plant_time(),
+            limit_s,
+        )
+        self.free_running = True
+        ticks = 0
+        while self._powered() and ticks * self.period < limit_s:
+            self._cycle_frames.append([])
+            self._tick_period()
+            self._free_ticks += 1
+            ticks += 1
+            self._record(self._plant_time(), synced=False)
+        self.free_running = False
+        log.warning(
+            "lost master: %s at t = %.6g s",
+            "power stages still on" if self._powered() else "every power stage off",
+            self._plant_time(),
+        )
+        return ticks
 
     def _realtime_tick(self, now: float) -> None:
         self._integrate_to(now)
@@ -639,20 +927,38 @@ class Emulator:
         # the last cycle has no SYNC to close it (shutdown): left out, as in hil.transport.bus_load
         return cycle_loads(self._cycle_frames[1:-1], bitrate=bitrate, period=self.period)
 
+    def write_faults(self, path: Path) -> None:
+        """What the fault plan did (:mod:`hil.results.fault_log`); nothing without a plan."""
+        if self.faults is not None:
+            write_fault_log(path, self.faults.entries())
+
     def write_truth(self, path: Path) -> None:
-        n = self.plant.n
-        xs = np.array(self.truth.x) if self.truth.x else np.zeros((0, self.plant.n_state))
-        np.savez_compressed(
-            path,
-            t=np.array(self.truth.t),
-            q=xs[:, :n],
-            qd=xs[:, n : 2 * n],
-            current=xs[:, 2 * n :],
-            tau=np.array(self.truth.tau) if self.truth.tau else np.zeros((0, len(self.drives))),
-            synced=np.array(self.truth.synced, dtype=bool),
-            powered=np.array(self.truth.powered, dtype=bool).reshape(-1, len(self.drives)),
-            joint_names=np.array(self.plant.mechanism.joint_names),
-        )
+        """The truth (``.npz``); the rows written as it went (:meth:`record_to`) are flushed
+        first (they stay complete should the ``.npz`` not fit the disk), then removed."""
+        with contextlib.suppress(OSError):
+            self._flush_truth()
+        columns: dict[str, Any] = self._truth_columns(0, len(self.truth.t))
+        try:
+            np.savez_compressed(
+                path, **columns, joint_names=np.array(self.plant.mechanism.joint_names)
+            )
+        except OSError:  # a full disk: no file cut short (the rows stay)
+            Path(path).unlink(missing_ok=True)
+            raise
+        if self._rows is not None:
+            self._rows.close(remove=True)
+            self._rows = None
+
+
+def _identity(bus: BusConfig, joint: str) -> dict[Any, Any]:
+    """0x1018 of the node of ``joint`` as the bus file gives it (nothing: the EDS's)."""
+    it = bus.identity.get(joint)
+    if it is None:
+        return {}
+    out = {(0x1018, 1): it.vendor_id, (0x1018, 2): it.product_code}
+    if it.revision is not None:
+        out[(0x1018, 3)] = it.revision
+    return out
 
 
 def _motor_rad_per_inc(d: ServoDrive | IdealTorqueDrive) -> float:

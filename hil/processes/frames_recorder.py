@@ -28,6 +28,9 @@ log that reads back, absolute times included, to the last flushed frame (at most
 Ready signal. Once the bus is open (the socket hears the bus) ``ready_file`` is written (JSON with
 the pid, the bus and the log path, created atomically), so a supervisor can wait for it before
 letting frames flow.
+
+The lockstep end-of-cycle frame (:mod:`hil.transport.end_of_cycle`) is no drive traffic: it is
+not written, nor counted.
 """
 
 from __future__ import annotations
@@ -39,7 +42,6 @@ import time
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
 
 import can
 
@@ -47,6 +49,7 @@ from hil.core.errors import BusError, ConfigError
 from hil.results.frames_log import LOG_SUFFIXES, RecorderSummary, open_writer
 from hil.results.rundir import sidecar_path, write_json_atomic
 from hil.transport.bus import BusSpec, bus_kernel_drops, open_bus
+from hil.transport.end_of_cycle import is_end_of_cycle
 from hil.transport.loopback import LoopbackBus
 
 __all__ = ["record"]
@@ -54,6 +57,11 @@ __all__ = ["record"]
 _SIDECAR_EVERY = 1.0
 #: how long the recorder sleeps when the socket is empty (s)
 POLL_S = 0.004
+#: the recorder's socket receive buffer (bytes; the kernel doubles it, a loopback datagram
+#: takes about 1.3 KB of it: some 100,000 frames). The recorder may fall seconds behind the bus
+#: on a loaded machine (nice 10 beside two processes that poll the bus) and catch up; with the
+#: 8 MiB of the other bus objects a 10 s gymnast run beside another run lost 17,407 frames here.
+RECORDER_RECEIVE_BUFFER = 64 * 1024 * 1024
 _DRAIN_LIMIT = 0.5
 
 
@@ -85,7 +93,7 @@ def record(
         Longest time a received BLF frame waits in memory before it goes to the OS, s, in
         [0.001, 10] (ASC frames go at once).
     receive_buffer : int, optional
-        Socket receive buffer to ask for, bytes (default: :func:`hil.transport.bus.open_bus`'s).
+        Socket receive buffer to ask for, bytes (default :data:`RECORDER_RECEIVE_BUFFER`).
     on_ready : callable, optional
         Called once the bus is open (after ``ready_file`` is written).
 
@@ -110,8 +118,10 @@ def record(
     if not path.parent.is_dir():
         raise ConfigError(f"recorder log {str(path)!r}: folder {str(path.parent)!r} does not exist")
     stop = threading.Event() if stop is None else stop
-    kwargs: dict[str, Any] = {} if receive_buffer is None else {"receive_buffer": receive_buffer}
-    bus = open_bus(spec, **kwargs)
+    bus = open_bus(
+        spec,
+        receive_buffer=RECORDER_RECEIVE_BUFFER if receive_buffer is None else receive_buffer,
+    )
     wall0, mono0 = time.time(), time.monotonic()
     summary = RecorderSummary(
         bus=str(spec),
@@ -181,6 +191,8 @@ def record(
                 # log's times do not depend on when they are read.
                 time.sleep(poll_s)
                 msg = bus.recv(0.0)
+            if msg is not None and is_end_of_cycle(msg):
+                continue  # lockstep's end of a SYNC's burst: not drive traffic, not in the log
             if msg is not None:
                 msg.channel = None
                 writer.on_message_received(msg)

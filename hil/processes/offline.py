@@ -57,10 +57,12 @@ def run_variant(
     """
     plant = build_plant(v.plant) if plant is None else plant
     x = initial_state(plant, v.plant)
-    controller = build_controller(v.controller, plant)
+    # the controller's side (law design, estimator) uses the design model, never the plant's state
+    design = plant if v.design is None else build_plant(v.design)
+    controller = build_controller(v.controller, design)
     period = v.control.period_s
     res, nm_per_pm, gear_rated = scalings(plant, v.plant.passive_encoder_cpr)
-    estimator = build_estimator(v.estimator, res, period)
+    estimator = build_estimator(v.estimator, res, period, design)
     delay = period if (pdo_delay and compensate) else 0.0
     cycle = ControlCycle(controller, estimator, res, nm_per_pm, period, actuation_delay=delay)
     n, n_act, m = plant.n, len(plant.drives), v.control.cycles
@@ -75,6 +77,7 @@ def run_variant(
         tau_meas=np.empty((m, n_act)),
         current=np.empty((m, len(plant.servo))),
         compute_s=np.empty(m),
+        nis=np.full((m, n), np.nan),
     )
     u = np.zeros(n_act)
     for k in range(m):
@@ -84,6 +87,8 @@ def run_variant(
         out = cycle.step(k * period, counts, tpm)
         tr.q_true[k], tr.qd_true[k], tr.current[k] = q, qd, i
         tr.q_meas[k], tr.v_kf[k], tr.v_fd[k] = out.position, out.velocity, out.velocity_fd
+        if out.nis is not None:
+            tr.nis[k] = out.nis
         tr.tau_cmd[k], tr.tau_meas[k], tr.compute_s[k] = (
             out.torque,
             out.measured_torque,
@@ -129,6 +134,7 @@ def simulate(
                 "realtime_factor": (len(tr.t) * v.control.period_s) / wall if wall > 0 else None,
                 "saturated_cycles": controller.saturated_cycles,
                 "drives": [type(d).__name__ for d in run.plant.drives],
+                "design_keys": list(v.design_keys),
             }
         )
     report = {

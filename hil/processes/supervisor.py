@@ -9,22 +9,146 @@ that exits early, or a controller that makes no progress for ``hang_s`` seconds,
 The others are then shut down in order (controller, emulator, recorder: SIGTERM, then SIGKILL
 after a grace period) and the run directory still gets its frames log and a report naming the
 failure.
+
+No child outlives the supervisor. Each child is told the supervisor's pid in its environment
+(:data:`SUPERVISOR_ENV`) and, first thing, calls :func:`join_supervisor`: the kernel then sends
+it SIGTERM when the supervisor dies, however it dies (``PR_SET_PDEATHSIG``; the parent is checked
+again after setting it, so a supervisor that died during the child's start-up is seen too), and
+a child that has lost its supervisor has :data:`ORPHAN_EXIT_S` seconds to write its records
+before SIGALRM ends it. The children stay in the supervisor's process group (a terminal's signals
+reach them too) but ignore SIGINT and SIGHUP: the supervisor stops them in order itself
+(:meth:`Supervisor.interrupt`: a first signal stops the run as if it had failed, a second one
+kills the children at once; the report is written either way).
 """
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import json
+import os
 import signal
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 from hil.core.errors import HilError
 
-__all__ = ["Child", "Supervisor"]
+__all__ = [
+    "ORPHAN_EXIT_S",
+    "REALTIME_LOCK",
+    "SUPERVISOR_ENV",
+    "Child",
+    "ControllerStalls",
+    "Supervisor",
+    "arm_orphan_exit",
+    "join_supervisor",
+    "realtime_lock",
+    "supervised",
+    "supervisor_gone",
+]
+
+#: the environment variable that tells a child the pid of the supervisor it belongs to
+SUPERVISOR_ENV = "HIL_SUPERVISOR_PID"
+#: a child that lost its supervisor is ended (SIGALRM) this long after its SIGTERM (s)
+ORPHAN_EXIT_S = 0.9
+_PR_SET_PDEATHSIG = 1
+
+
+#: the machine-wide lock of realtime runs (one at a time: two would take each other's CPUs)
+REALTIME_LOCK = Path(
+    "/run/lock/hil-realtime.lock" if os.path.isdir("/run/lock") else "/tmp/hil-realtime.lock"
+)
+
+
+def realtime_lock(what: str, *, force: bool = False, path: Path | None = None) -> IO[str] | None:
+    """Take the machine-wide lock of realtime runs (``flock`` on :data:`REALTIME_LOCK`), held
+    until the returned file is closed (or the process ends). ``what`` (the run directory) is
+    written into it for the message a second run gets.
+
+    Raises
+    ------
+    HilError
+        Another process holds it (its pid and run named), unless ``force``: then None is
+        returned and the run goes on beside the other.
+    """
+    import fcntl
+
+    path = REALTIME_LOCK if path is None else path
+    f = path.open("a+")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        holder = f.read().strip() or "another process"
+        f.close()
+        if force:
+            return None
+        raise HilError(
+            f"another realtime run holds this machine ({holder}; lock {path}): two realtime runs "
+            "at once take each other's CPUs; wait for it, or give --force"
+        ) from None
+    f.seek(0)
+    f.truncate()
+    f.write(f"pid {os.getpid()}, {what}\n")
+    f.flush()
+    return f
+
+
+#: the supervisor this process joined (join_supervisor), or None
+_joined: int | None = None
+
+
+def supervised() -> int | None:
+    """The pid of this process's supervisor (None: not started by one)."""
+    if _joined is not None:
+        return _joined
+    value = os.environ.get(SUPERVISOR_ENV)
+    return int(value) if value and value.isdigit() else None
+
+
+def supervisor_gone() -> bool:
+    """Whether this process was started by a supervisor that is no longer its parent."""
+    pid = supervised()
+    return pid is not None and os.getppid() != pid
+
+
+def join_supervisor() -> None:
+    """Child side: die with the supervisor, leave SIGINT and SIGHUP to it.
+
+    Asks the kernel for SIGTERM when the parent dies (``prctl(PR_SET_PDEATHSIG)``, Linux), then
+    checks that the parent is still the supervisor (it may have died before the request): if
+    not, the process exits at once (status 1). Does nothing in a process no supervisor started.
+    """
+    global _joined
+    pid = supervised()
+    if pid is None:
+        return
+    # what this process starts is not the supervisor's child: the variable goes no further
+    _joined = pid
+    os.environ.pop(SUPERVISOR_ENV, None)
+    with contextlib.suppress(OSError, AttributeError):
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+    if os.getppid() != pid:
+        sys.stderr.write("supervisor gone before this process started: exiting\n")
+        os._exit(1)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGHUP, signal.SIG_IGN)
+
+
+def arm_orphan_exit() -> None:
+    """Where the supervisor is gone: end this process (SIGALRM, its default action) in
+    :data:`ORPHAN_EXIT_S` seconds, whatever its shutdown is doing by then. Called from the
+    children's SIGTERM handlers."""
+    if supervisor_gone():
+        signal.signal(signal.SIGALRM, signal.SIG_DFL)
+        signal.setitimer(signal.ITIMER_REAL, ORPHAN_EXIT_S)
 
 
 @dataclass
@@ -34,41 +158,66 @@ class Child:
     role: str
     argv: list[str]
     log: Path
-    nice: int = 0
     #: the file the child writes once it is on the bus (None: nothing to wait for)
     ready_file: Path | None = None
+    #: the file the child's command waits for by itself before its first frame (``--after``):
+    #: it is started with the first child, so that its imports and models are ready in time
+    waits_for: Path | None = None
     proc: subprocess.Popen[bytes] | None = None
     _log_file: IO[bytes] | None = None
 
     def start(self) -> None:
         self._log_file = self.log.open("wb")
+        # the child joins this process (see join_supervisor): it dies with it; it stays in this
+        # process group, no new session, so nothing of the run is cut off from the terminal
+        env = {**os.environ, SUPERVISOR_ENV: str(os.getpid())}
         self.proc = subprocess.Popen(
-            self.argv if self.nice == 0 else ["nice", "-n", str(self.nice), *self.argv],
+            self.argv,
             stdout=self._log_file,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
-            start_new_session=True,
+            env=env,
         )
+
+    @property
+    def pid(self) -> int | None:
+        return None if self.proc is None else self.proc.pid
 
     @property
     def returncode(self) -> int | None:
         return None if self.proc is None else self.proc.poll()
 
-    def stop(self, grace_s: float = 5.0) -> int | None:
-        """SIGTERM, wait up to ``grace_s``, then SIGKILL; returns the exit status."""
+    def stop(self, grace_s: float = 5.0, hurry: Any = None) -> int | None:
+        """SIGTERM, wait up to ``grace_s`` (less once ``hurry()`` is true), then SIGKILL; returns
+        the exit status. A stopped child (SIGSTOP) is continued so that it sees the SIGTERM."""
         if self.proc is None:
             return None
         if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(grace_s)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5.0)
+            with contextlib.suppress(ProcessLookupError):
+                self.proc.send_signal(signal.SIGTERM)
+                self.proc.send_signal(signal.SIGCONT)
+            deadline = time.monotonic() + grace_s
+            while self.proc.poll() is None:
+                if time.monotonic() > deadline or (hurry is not None and hurry()):
+                    self.proc.kill()
+                    self.proc.wait(5.0)
+                    break
+                time.sleep(0.01)
         if self._log_file is not None:
             self._log_file.close()
             self._log_file = None
         return self.proc.returncode
+
+    def stopped(self) -> bool:
+        """Whether the child is stopped (SIGSTOP, a debugger): state ``T`` or ``t`` in
+        ``/proc/<pid>/stat``."""
+        if self.proc is None or self.proc.poll() is not None:
+            return False
+        try:
+            state = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        except (OSError, IndexError):
+            return False
+        return state in ("T", "t")
 
     def tail(self, lines: int = 8) -> str:
         try:
@@ -78,6 +227,97 @@ class Child:
         return "\n".join(text[-lines:])
 
 
+class ControllerStalls:
+    """Stop the controller process (SIGSTOP) for given windows of its run, and continue it
+    (SIGCONT): a fault plan's ``stall``, acting around the process, which knows nothing of it.
+
+    The windows are in the run's time from t = 0, the controller's first cycle. That instant on
+    the wall clock is read from the controller's progress file: it first writes it right after
+    cycle 0 (:meth:`hil.processes.controller.ControllerProcess._loop`), so its modification time
+    is t = 0 to within that cycle's compute (less than a period). A thread then waits for each
+    window's wall time (``time.time()``, the clock of file times) and signals the process.
+    What it did is written to ``log`` (JSON: per window ``index``, ``at_s``, ``duration_s``,
+    ``stopped_s`` and ``continued_s``, the times it sent the signals from t = 0, null where it
+    did not).
+
+    Parameters
+    ----------
+    windows : sequence of (int, float, float)
+        ``(index in the plan, at_s, duration_s)``, s.
+    progress_file, log : Path
+    """
+
+    def __init__(
+        self, windows: Sequence[tuple[int, float, float]], progress_file: Path, log: Path
+    ) -> None:
+        self.windows = sorted(windows, key=lambda w: w[1])
+        self.progress_file = progress_file
+        self.log = log
+        self.done: list[dict[str, Any]] = [
+            {"index": i, "at_s": at, "duration_s": d, "stopped_s": None, "continued_s": None}
+            for i, at, d in self.windows
+        ]
+        self._quit = threading.Event()
+        self._stopped_now = False
+        self._since = 0.0  # monotonic time of the last SIGSTOP or SIGCONT
+        self._thread: threading.Thread | None = None
+        self._child: Child | None = None
+
+    def start(self, child: Child) -> None:
+        """Begin watching ``child`` (the controller, just started)."""
+        self._child = child
+        self._thread = threading.Thread(target=self._run, name="stalls", daemon=True)
+        self._thread.start()
+
+    def on_purpose(self, grace_s: float) -> bool:
+        """Whether the controller is stopped on purpose now, or was continued less than
+        ``grace_s`` ago (it has a cycle's catching up to do)."""
+        return self._stopped_now or time.monotonic() - self._since < grace_s
+
+    def _signal(self, sig: signal.Signals) -> bool:
+        pid = None if self._child is None else self._child.pid
+        if pid is None or self._child is None or self._child.returncode is not None:
+            return False
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, sig)
+            return True
+        return False
+
+    def _run(self) -> None:
+        t0 = None
+        while t0 is None and not self._quit.is_set():
+            try:
+                t0 = self.progress_file.stat().st_mtime
+            except FileNotFoundError:
+                self._quit.wait(0.0005)
+        if t0 is None:
+            return
+        for rec in self.done:
+            if not self._quit.wait(max(0.0, t0 + rec["at_s"] - time.time())):
+                self._stopped_now = self._signal(signal.SIGSTOP)
+                self._since = time.monotonic()
+                if self._stopped_now:
+                    rec["stopped_s"] = time.time() - t0
+            end = t0 + rec["at_s"] + rec["duration_s"]
+            self._quit.wait(max(0.0, end - time.time()))  # continued at quit too, early
+            if self._stopped_now:
+                self._signal(signal.SIGCONT)
+                rec["continued_s"] = time.time() - t0
+                self._stopped_now = False
+                self._since = time.monotonic()
+            if self._quit.is_set():
+                return
+
+    def close(self) -> None:
+        """Continue the controller if it is stopped, end the thread, write the log."""
+        self._quit.set()
+        if self._thread is not None:
+            self._thread.join(5.0)
+        if self._stopped_now:
+            self._signal(signal.SIGCONT)
+        self.log.write_text(json.dumps({"stalls": self.done}, indent=2) + "\n")
+
+
 class Supervisor:
     """Run the three processes of a bus run and watch them.
 
@@ -85,16 +325,29 @@ class Supervisor:
     ----------
     recorder, emulator, controller : Child
         The children, started in this order, each once the one before is ready (its
-        ``ready_file`` exists); their command lines are the caller's (``hil run`` starts ``hil``
-        sub-commands), the supervisor knows none.
+        ``ready_file`` exists), or all at once where a child's command waits for the one
+        before's ready file by itself (``waits_for``: ``hil emulate --after``, ``hil control
+        --after``, which import and build their models meanwhile); their command lines are the
+        caller's (``hil run`` starts ``hil`` sub-commands), the supervisor knows none.
     run_json : Path
         Written at the start with ``described`` and at the end with the outcome added, so the
         run directory describes itself.
     progress_file : Path
         ``cycles_done cycles_planned``, written by the controller as it goes.
 
-    Attributes after :meth:`run`: ``failure`` (None, or a sentence naming what failed) and
-    ``exit_codes`` (role -> status).
+    ready_timeout_s : float
+        A child whose ready file is not there this long after its start failed to start (its
+        log's tail in the failure). Generous: a start that takes about a second here took 20 s
+        in the one-CPU user-mode kernel of ``hil vcan`` on a loaded host (imports and numba's
+        cache over hostfs).
+    stalls : ControllerStalls, optional
+        The controller's stops on purpose (a fault plan's ``stall``): while one lasts, and for
+        ``hang_s`` after it, the controller is not taken for hung or stopped.
+
+    Attributes after :meth:`run`: ``failure`` (None, or a sentence naming what failed),
+    ``exit_codes`` (role -> status) and ``timeline`` (event -> Unix time: ``started``,
+    ``recorder_ready``, ``emulator_ready``, ``controller_started``, ``controller_exited``,
+    ``stopped``; those the run reached), written into run.json too.
     """
 
     def __init__(
@@ -107,8 +360,9 @@ class Supervisor:
         described: dict[str, object],
         progress_file: Path,
         hang_s: float = 2.0,
-        ready_timeout_s: float = 30.0,
+        ready_timeout_s: float = 90.0,
         progress: bool = False,
+        stalls: ControllerStalls | None = None,
     ) -> None:
         self.recorder, self.emulator, self.controller = recorder, emulator, controller
         self.children = [recorder, emulator, controller]
@@ -121,6 +375,27 @@ class Supervisor:
         self.shutdown_s = 15.0
         self.failure: str | None = None
         self.exit_codes: dict[str, int | None] = {}
+        #: when each step of the run happened (:meth:`_mark`), into run.json as ``timeline``
+        self.timeline: dict[str, float] = {}
+        #: the signals received (see :meth:`interrupt`)
+        self.signals: list[str] = []
+        #: the controller's stalls on purpose (a fault plan's ``stall``): not a hang
+        self.stalls = stalls
+
+    def interrupt(self, signum: int) -> None:
+        """A signal to the supervisor (``hil run`` routes SIGINT, SIGTERM and SIGHUP here, from
+        its signal handlers): the first stops the run at the next look (the children are stopped
+        in order, the report is written); a second one during the shutdown kills the children
+        still running at once."""
+        self.signals.append(signal.Signals(signum).name)
+
+    def _interrupted(self) -> None:
+        if self.signals and self.failure is None:
+            name = self.signals[0]
+            raise HilError(f"interrupted ({'Ctrl-C' if name == 'SIGINT' else name})")
+
+    def _hurry(self) -> bool:
+        return len(self.signals) > 1
 
     def _flags(self) -> list[Path]:
         """The files the children signal through, cleared before and after a run."""
@@ -137,6 +412,7 @@ class Supervisor:
             return
         deadline = time.monotonic() + self.ready_timeout_s
         while not child.ready_file.exists():
+            self._interrupted()
             if child.returncode is not None:
                 raise HilError(
                     f"{child.role} exited with status {child.returncode} before it was ready:\n"
@@ -160,28 +436,74 @@ class Supervisor:
         self.write_run_json()
         for f in self._flags():
             f.unlink(missing_ok=True)
+        self._mark("started")
         try:
             self.recorder.start()
+            for child in (self.emulator, self.controller):
+                if child.waits_for is not None:  # it waits for the one before by itself
+                    child.start()
             self._wait_ready(self.recorder)
-            self.emulator.start()
+            self._mark("recorder_ready")
+            if self.emulator.proc is None:
+                self.emulator.start()
             self._wait_ready(self.emulator)
-            self.controller.start()
+            self._mark("emulator_ready")
+            if self.controller.proc is None:
+                self.controller.start()
+            self._mark("controller_started")  # or let go, where it was started early
+            if self.stalls is not None:
+                self.stalls.start(self.controller)
             self._watch()
         except HilError as err:
             self.failure = str(err)
         except KeyboardInterrupt:
             self.failure = "interrupted (Ctrl-C)"
+        except OSError as err:  # a child that cannot be started (a full disk: its log)
+            self.failure = f"{type(err).__name__}: {err}"
         finally:
+            if self.stalls is not None:
+                self.stalls.close()
             self._shutdown()
-            self.write_run_json(failure=self.failure, exit_codes=self.exit_codes)
+            self._mark("stopped")
+            if self.failure is None:  # one that died while the controller finished, unseen
+                for child in (self.emulator, self.recorder):
+                    code = self.exit_codes.get(child.role)
+                    if code not in (0, None):
+                        self.failure = (
+                            f"{child.role} died (exit status {code}) during the run:\n"
+                            f"{child.tail()}"
+                        )
+                        break
+            self.write_run_json(
+                failure=self.failure, exit_codes=self.exit_codes, timeline=self.timeline
+            )
         return self.failure is None
+
+    def _mark(self, event: str) -> None:
+        """When ``event`` happened (Unix time, s: comparable with the children's own stamps)."""
+        self.timeline[event] = time.time()
 
     def _watch(self) -> None:
         last_progress: tuple[int, int] | None = None
         last_change = time.monotonic()
+        stopped_since: dict[str, float] = {}
         while True:
+            self._interrupted()
+            stalled = self.stalls is not None and self.stalls.on_purpose(self.hang_s)
+            for child in self.children:
+                if (child is self.controller and stalled) or not child.stopped():
+                    stopped_since.pop(child.role, None)
+                elif time.monotonic() - stopped_since.setdefault(child.role, time.monotonic()) > (
+                    self.hang_s
+                ):
+                    self.failure = (
+                        f"{child.role} stopped (SIGSTOP or a debugger) for more than "
+                        f"{self.hang_s:g} s during the run"
+                    )
+                    return
             rc = self.controller.returncode
             if rc is not None:
+                self._mark("controller_exited")
                 if rc != 0:
                     self.failure = f"controller exited with status {rc}:\n{self.controller.tail()}"
                 return
@@ -199,7 +521,7 @@ class Supervisor:
                     f"controller did not exit within {self.shutdown_s} s of its last cycle"
                 )
                 return
-            if p != last_progress:
+            if p != last_progress or stalled:
                 last_progress, last_change = p, now
                 if self.show_progress and p is not None:
                     _bar(*p)
@@ -213,7 +535,7 @@ class Supervisor:
 
     def _shutdown(self) -> None:
         for child in (self.controller, self.emulator, self.recorder):
-            code = child.stop()
+            code = child.stop(hurry=self._hurry)
             self.exit_codes[child.role] = code
         if self.show_progress:
             sys.stderr.write("\n")

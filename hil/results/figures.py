@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from controllers.base import wrap_angle
+from controllers.estimator import NIS_BOUNDS_95
 from hil.core.config import Variant
 from hil.core.errors import ConfigError
 from hil.results.metrics import balance_figures, step_figures
@@ -82,14 +83,17 @@ def figures(
         names = v.metrics.joints or tuple(mech.joint_names[j] for j in joints)
         final = law.final
         r = final if final is not None else np.zeros(len(joints))
-        r0 = law.initial if law.initial is not None else tr.q_meas[0, joints]
+        # the first measured row (a bus run's first cycles may have had no sample: NaN)
+        rows = np.nonzero(np.all(np.isfinite(tr.q_meas), axis=1))[0]
+        q_first = tr.q_meas[rows[0] if len(rows) else 0]
+        r0 = law.initial if law.initial is not None else q_first[joints]
         for joint in names:
             j = mech.joint_names.index(joint)
             k = list(joints).index(j)
             sfig = step_figures(
                 tr.t,
                 tr.q_meas[:, j],
-                float(tr.q_meas[0, j] if final is None else r0[k]),
+                float(q_first[j] if final is None else r0[k]),
                 float(r[k]),
                 v.metrics.settle_band,
             )
@@ -140,19 +144,47 @@ def figures(
 
 
 def _estimator_figures(v: Variant, tr: Trace, plant: CoupledPlant) -> list[dict[str, Any]]:
-    """Per joint: the encoder's step (rad) and the RMS errors (rad/s) of the Kalman and the
-    finite-difference velocities against the true velocity."""
+    """Per joint: the encoder's step (rad), the RMS errors (rad/s) of the Kalman and the
+    finite-difference velocities against the true velocity and their ``ratio``, the filter's
+    normalised innovation squared (``nis_mean``, ``nis_in_bounds_pct``: the share inside the
+    95 % χ² bounds of one degree of freedom, 95 % for a consistent filter) and, for a driven
+    joint, ``chatter_nm``: the RMS of its torque command's step from one cycle to the next (N·m).
+    """
     res, _, _ = scalings(plant, v.plant.passive_encoder_cpr)
-    return [
-        {
-            "variant": v.name,
-            "joint": name,
-            "resolution_rad": float(res[j]),
-            "kalman_rms_rad_s": rms(tr.v_kf[:, j] - tr.qd_true[:, j]),
-            "finite_difference_rms_rad_s": rms(tr.v_fd[:, j] - tr.qd_true[:, j]),
-        }
-        for j, name in enumerate(plant.mechanism.joint_names)
-    ]
+    mech = plant.mechanism
+    drive_of = {j: k for k, j in enumerate(mech.actuated)}
+    out = []
+    for j, name in enumerate(mech.joint_names):
+        kf = rms(tr.v_kf[:, j] - tr.qd_true[:, j])
+        fd = rms(tr.v_fd[:, j] - tr.qd_true[:, j])
+        k = drive_of.get(j)
+        out.append(
+            {
+                "variant": v.name,
+                "joint": name,
+                "resolution_rad": float(res[j]),
+                "kalman_rms_rad_s": kf,
+                "finite_difference_rms_rad_s": fd,
+                "ratio": kf / fd if kf is not None and fd else None,
+                **nis_figures(tr.nis[:, j] if tr.nis.shape[1:] == (plant.n,) else None),
+                "chatter_nm": None if k is None else rms(np.diff(tr.tau_cmd[:, k])),
+            }
+        )
+    return out
+
+
+def nis_figures(nis: FloatArray | None) -> dict[str, float | None]:
+    """``nis_mean`` and ``nis_in_bounds_pct`` (inside the 95 % χ² bounds of one degree of
+    freedom, :data:`controllers.estimator.NIS_BOUNDS_95`) of one joint's NIS series (NaN
+    where the filter had no sample); None where nothing was recorded."""
+    x = None if nis is None else nis[np.isfinite(nis)]
+    if x is None or not x.size:
+        return {"nis_mean": None, "nis_in_bounds_pct": None}
+    lo, hi = NIS_BOUNDS_95
+    return {
+        "nis_mean": float(np.mean(x)),
+        "nis_in_bounds_pct": float(100.0 * np.mean((x >= lo) & (x <= hi))),
+    }
 
 
 def rms(err: FloatArray) -> float | None:

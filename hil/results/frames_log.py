@@ -10,6 +10,7 @@ the modelled bus load of each SYNC cycle.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from datetime import datetime
 from pathlib import Path
@@ -20,13 +21,14 @@ import numpy as np
 
 from drives import cob_ids
 from hil.core.errors import ConfigError
-from hil.transport.bus_load import cycle_loads, frames_by_cycle
+from hil.transport.bus_load import cycle_load, cycle_loads, frames_by_cycle
 
 __all__ = [
     "LOG_SUFFIXES",
     "AscFlushWriter",
     "FlushingBLFWriter",
     "RecorderSummary",
+    "frames_lost",
     "frames_summary",
     "open_writer",
 ]
@@ -84,12 +86,9 @@ class RecorderSummary:
 
     @property
     def lost(self) -> int:
-        """Frames on the bus that are not in the log, as far as the counters know.
-
-        The larger of the two counts: on loopback a frame the kernel dropped also leaves a gap in
-        its sender's sequence numbers.
-        """
-        return max(self.kernel_drops or 0, self.sequence_gaps or 0)
+        """Frames on the bus that are not in the log, as far as the counters know
+        (:func:`frames_lost`)."""
+        return frames_lost(self.kernel_drops, self.sequence_gaps)
 
     @property
     def clock_stepped(self) -> bool:
@@ -159,14 +158,40 @@ def open_writer(path: Path) -> FlushingBLFWriter | AscFlushWriter:
     )
 
 
-def frames_summary(path: Path, period: float, bitrate: float = 1e6) -> dict[str, Any]:
-    """Count the frames of a log and model its bus load per SYNC cycle (reads to the end)."""
+def frames_lost(kernel_drops: int | None, sequence_gaps: int | None) -> int:
+    """Frames on the bus that are not in a recorder's log: the larger of its two counts (on
+    loopback a frame the kernel dropped also leaves a gap in its sender's sequence numbers)."""
+    return max(kernel_drops or 0, sequence_gaps or 0)
+
+
+def frames_summary(
+    path: Path,
+    period: float,
+    bitrate: float = 1e6,
+    run_cycles: int | None = None,
+    wire: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Count the frames of a log and model its bus load per SYNC cycle (reads to the end).
+
+    ``wire``: the emulator's own account of the wire (its truth sidecar: ``bits`` and ``frames``
+    per SYNC cycle from the first SYNC on, as the wire model put them in their cycles), taken for
+    the bus load where there is one (``bus_load_source`` says which): it does not depend on the
+    order in which the OS handed two senders' frames to the recorder, and it is already counted.
+    Without it (a run of the controller alone) the log's own frames are split at its SYNCs.
+
+    ``bus_load_pct`` (mean, busiest cycle) and ``cycles_not_fitting`` judge the run's own cycles:
+    the first ``run_cycles`` SYNC cycles of the log (all of them where None). The cycles after
+    them (the safe stop, its EMCY and SDO traffic, whose interleaving with the master's SYNCs
+    follows the host's scheduling even in lockstep) are reported apart as
+    ``bus_load_after_run_pct``; ``bus_load_per_cycle`` keeps every cycle (for the plots).
+    """
     out: dict[str, Any] = {
         "path": path.name,
         "frames": 0,
         "sync": 0,
         "readable": False,
         "error": None,
+        "bitrate": bitrate,
     }
     messages = []
     try:
@@ -180,12 +205,27 @@ def frames_summary(path: Path, period: float, bitrate: float = 1e6) -> dict[str,
     out["sync"] = sum(
         1 for m in messages if m.arbitration_id == cob_ids.SYNC and not m.is_extended_id
     )
-    cycles = frames_by_cycle(messages, sync_id=cob_ids.SYNC)
-    loads = cycle_loads(cycles, bitrate=bitrate, period=period)
+    bits, counts = (wire or {}).get("bits"), (wire or {}).get("frames")
+    if isinstance(bits, list) and isinstance(counts, list) and len(bits) == len(counts):
+        loads = [
+            cycle_load(int(f), int(b), bitrate=bitrate, period=period)
+            for b, f in zip(bits, counts, strict=True)
+        ]
+        out["bus_load_source"] = "emulator"
+    else:
+        loads = cycle_loads(
+            frames_by_cycle(messages, sync_id=cob_ids.SYNC), bitrate=bitrate, period=period
+        )
+        out["bus_load_source"] = "frames log"
     if loads:
         pct = np.array([c.load_pct for c in loads])
-        out["bus_load_pct"] = {"mean": float(pct.mean()), "max": float(pct.max())}
-        out["cycles_not_fitting"] = int(sum(not c.fits for c in loads))
+        n = len(loads) if run_cycles is None else min(run_cycles, len(loads))
+        if n:
+            run = pct[:n]
+            out["bus_load_pct"] = {"mean": float(run.mean()), "max": float(run.max())}
+        if n < len(loads):
+            out["bus_load_after_run_pct"] = {"cycles": len(loads) - n, "max": float(pct[n:].max())}
+        out["cycles_not_fitting"] = int(sum(not c.fits for c in loads[:n]))
         out["bus_load_per_cycle"] = pct.round(3).tolist()
     tpdo: dict[str, int] = {}
     for m in messages:

@@ -51,13 +51,19 @@ def step_figures(
 
     The response is normalised, ``s = (y − initial)/(reference − initial)``, so that downward
     steps read like upward ones. The final value is the mean of ``s`` over the last 10 % of the
-    samples; a response that never settles into the band has no settling time.
+    samples; a response that never settles into the band has no settling time. NaN samples (the
+    cycles before the controller's first sample) are left out.
     """
     step = reference - initial
     if step == 0:
         return StepFigures(None, None, None, None, None)
     s = (np.asarray(y) - initial) / step
     t = np.asarray(t)
+    known = np.isfinite(s)
+    if not known.all():
+        s, t = s[known], t[known]
+    if len(s) == 0:
+        return StepFigures(None, None, None, None, None)
     tail = s[-max(1, len(s) // 10) :]
     final = float(np.mean(tail))
     sse = abs(1.0 - final) * 100.0

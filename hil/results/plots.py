@@ -11,8 +11,9 @@ state, no display, no backend to select.
 * ``angles.png``, ``velocities.png``, ``torques.png`` (and ``currents.png``): every coordinate
   over time (as paper 001's Figs. 2–7), the truth beside what the controller measured;
 * ``velocity_estimate.png``: the Kalman and finite-difference estimates against the true velocity;
-* ``timing.png``: histograms of SYNC lateness (with the machine's bare-loop baseline), TPDO
-  latency, compute time and RPDO latency (bus runs; the compute time only offline);
+* ``timing.png``: histograms (overflow counted) and per-cycle time series of SYNC lateness (with
+  the machine's bare-loop baseline), TPDO latency, compute time and RPDO latency (bus runs; the
+  compute time only offline);
 * ``bus_load.png``: the modelled bus load of each SYNC cycle, with the spec's limits;
 * ``mechanism.png``: the mechanism at a few instants, with the tool tip's path (and the
   reference path);
@@ -36,7 +37,7 @@ from matplotlib.ticker import NullLocator
 
 from hil.core.config import Variant
 from hil.results.drawing import drawing, tip
-from hil.results.figures import rms
+from hil.results.figures import nis_figures, rms
 from hil.results.references import LawReference, StepLevels
 from hil.results.summary import format_value
 from plant_emulator.mechanisms.base import FloatArray, Mechanism
@@ -138,6 +139,36 @@ def _legend(ax: Axes, **kw: Any) -> None:
         ax.legend(fontsize=8, loc=kw.pop("loc", "upper right"), framealpha=0.85, **kw)
 
 
+#: fault windows to shade on a time axis: (start s, end s or None: to the end, kind)
+Windows = Sequence[tuple[float, float | None, str]]
+_FAULT = "tab:purple"
+
+
+def _shade(axes: Sequence[Axes], windows: Windows, *, scale: float = 1.0) -> None:
+    """Shade each fault window on every axis of ``axes`` (x in s, or in cycles with ``scale``
+    = 1 / period), the window's kind written once at its top, on the first axis."""
+    for i, ax in enumerate(axes):
+        if not ax.get_visible():
+            continue
+        lo, hi = ax.get_xlim()
+        for start, end, kind in windows:
+            a, b = start * scale, (hi if end is None else end * scale)
+            ax.axvspan(a, b, color=_FAULT, alpha=0.12, lw=0)
+            if i == 0:
+                ax.text(
+                    a,
+                    1.0,
+                    f" {kind}",
+                    transform=ax.get_xaxis_transform(),
+                    fontsize=7,
+                    color=_FAULT,
+                    va="top",
+                    ha="left",
+                    clip_on=True,
+                )
+        ax.set_xlim(lo, hi)
+
+
 def _us(v: float) -> str:
     return f"{v:.0f} µs" if abs(v) >= 100 else f"{v:.3g} µs"
 
@@ -152,10 +183,13 @@ def step_response_plot(
     spec: Mapping[str, float],
     band: float,
     metrics: Sequence[Mapping[str, Any]] = (),
+    *,
+    windows: Windows = (),
 ) -> None:
     """Each stepped joint against its targets.
 
-    ``runs``: (label, colour, line style, t (s), measured q (m, n) rad) per run drawn.
+    ``runs``: (label, colour, line style, t (s), measured q (m, n) rad) per run drawn;
+    ``windows``: the fault plan's windows, shaded.
     """
     fig, axes = _figure(*_grid(len(levels)), height=2.8, right_in=2.55)
     t_end = max(float(r[3][-1]) for r in runs if len(r[3]))
@@ -236,6 +270,7 @@ def step_response_plot(
         ax.set_visible(False)
     for ax in axes[-_grid(len(levels))[1] :]:
         ax.set_xlabel("time (s)")
+    _shade(axes, windows)
     _save(fig, path, title)
 
 
@@ -245,8 +280,11 @@ def _per_joint(
     names: Sequence[str],
     unit: str,
     series: Sequence[tuple[str, dict[str, Any], FloatArray, FloatArray | None]],
+    *,
+    windows: Windows = (),
 ) -> None:
-    """One axis per coordinate; ``series``: (label, plot kwargs, t, values (m, len(names)))."""
+    """One axis per coordinate; ``series``: (label, plot kwargs, t, values (m, len(names)));
+    ``windows``: the fault plan's windows, shaded."""
     rows, cols = _grid(len(names))
     fig, axes = _figure(rows, cols)
     for j, (ax, name) in enumerate(zip(axes, names, strict=False)):
@@ -261,6 +299,7 @@ def _per_joint(
         ax.set_visible(False)
     for ax in axes[-cols:]:
         ax.set_xlabel("time (s)")
+    _shade(axes, windows)
     _save(fig, path, title)
 
 
@@ -272,9 +311,12 @@ def timing_plot(
     period_s: float,
     *,
     realtime: bool = False,
-) -> None:
-    """Histograms of the per-cycle timing figures (µs), log counts; in a realtime run the
-    RPDO latency is drawn against its deadline (the next SYNC, one period)."""
+    windows: Windows = (),
+) -> Figure:
+    """Per timing figure (µs) a row: its histogram (log counts) and its per-cycle time series, so
+    outliers show where they happened. The histogram's range ends above the 99.9th percentile:
+    the cycles beyond it are drawn in its last bin, counted in the legend, never dropped. In a
+    realtime run the RPDO latency is drawn against its deadline (the next SYNC, one period)."""
     panels = [
         ("sync_lateness_us", "SYNC lateness (µs)"),
         ("tpdo_latency_us", "TPDO latency: SYNC to last TPDO (µs)"),
@@ -282,11 +324,11 @@ def timing_plot(
         ("rpdo_latency_us", "RPDO latency: SYNC to last RPDO (µs)"),
     ]
     panels = [(k, lab) for k, lab in panels if k in timing and np.size(timing[k])]
-    rows, cols = (1, 1) if len(panels) == 1 else (2, 2)
-    fig, flat = _figure(rows, cols, height=2.4, sharex=False, gap_in=0.65)
-    for ax, (key, label) in zip(flat, panels, strict=False):
-        v = np.asarray(timing[key], dtype=float)
-        v = v[np.isfinite(v)]
+    fig, flat = _figure(max(1, len(panels)), 2, height=2.0, sharex=False, gap_in=0.65)
+    for row, (key, label) in enumerate(panels):
+        ax, series = flat[2 * row], flat[2 * row + 1]
+        raw = np.asarray(timing[key], dtype=float)
+        v = raw[np.isfinite(raw)]
         if v.size and np.ptp(v) == 0:
             ax.text(
                 0.5,
@@ -300,18 +342,21 @@ def timing_plot(
             ax.set_xticks([])
             ax.set_yticks([])
         elif v.size:
-            bins = np.linspace(0.0, float(np.percentile(v, 99.9)) * 1.15 + 1e-9, 60)
+            top = float(np.percentile(v, 99.9)) * 1.15 + 1e-9
+            bins = np.linspace(min(0.0, float(v.min())), top, 60)
+            over = int(np.sum(v > top))
             ax.hist(
-                np.clip(v, 0, bins[-1]),
+                np.clip(v, bins[0], top),
                 bins=bins.tolist(),
                 color=_BUS,
                 alpha=0.75,
-                label="this run",
+                label="this run"
+                + (f"; {over} cycle(s) above {_us(top)} in the last bin" if over else ""),
             )
             if key == "sync_lateness_us" and _finite(baseline_us):
                 b = np.asarray(baseline_us, dtype=float)
                 ax.hist(
-                    np.clip(b, 0, bins[-1]),
+                    np.clip(b, bins[0], top),
                     bins=bins.tolist(),
                     histtype="step",
                     color="black",
@@ -329,15 +374,37 @@ def timing_plot(
         ax.set_ylabel("cycles")
         ax.grid(alpha=0.3)
         _legend(ax)
-    for ax in flat[len(panels) :]:
+        t = np.arange(raw.size) * period_s
+        series.plot(t, raw, color=_BUS, lw=0.6)
+        if realtime and key == "rpdo_latency_us":
+            series.axhline(period_s * 1e6, color=_LIMIT, lw=1.2, label="deadline (one period)")
+        if v.size and np.ptp(v) > 0:
+            worst = int(np.nanargmax(raw))
+            series.plot(
+                t[worst], raw[worst], "o", color=_LIMIT, ms=4, label=f"max {_us(raw[worst])}"
+            )
+        series.set_xlabel("time (s)")
+        series.set_ylabel("µs")
+        series.grid(alpha=0.3)
+        _legend(series)
+    for ax in flat[2 * len(panels) :]:
         ax.set_visible(False)
+    _shade(flat[1 : 2 * len(panels) : 2], windows)  # the time series, not the histograms
     _save(fig, path, title)
+    return fig
 
 
 def bus_load_plot(
-    path: Path, title: str, load_pct: FloatArray, period_s: float, spec: Mapping[str, float]
+    path: Path,
+    title: str,
+    load_pct: FloatArray,
+    period_s: float,
+    spec: Mapping[str, float],
+    *,
+    windows: Windows = (),
 ) -> None:
-    """The modelled bus load of each SYNC cycle (%), its mean and the spec's limits."""
+    """The modelled bus load of each SYNC cycle (%), its mean and the spec's limits; the fault
+    plan's ``windows`` shaded (in cycles)."""
     fig, (ax,) = _figure(1, height=3.0)
     k = np.arange(len(load_pct))
     ax.plot(k, load_pct, color=_BUS, lw=0.8, label="modelled load of the cycle")
@@ -366,6 +433,7 @@ def bus_load_plot(
     ax.set_ylabel("bus load (%) at 1 Mbit/s")
     ax.grid(alpha=0.3)
     _legend(ax, loc="center right")
+    _shade([ax], windows, scale=1.0 / period_s)
     _save(fig, path, title)
 
 
@@ -420,6 +488,7 @@ def run_plots(
     plant: CoupledPlant,
     law: LawReference | None = None,
     offline: RunData | None = None,
+    fault_windows: Windows = (),
 ) -> list[Plot]:
     """Draw every plot of ``run`` (beside ``offline`` where given) into ``out_dir``.
 
@@ -438,6 +507,9 @@ def run_plots(
         The variant's plant model, as the run built it (its mechanism draws the motion).
     law : LawReference, optional
         What the law followed, as the run recorded it (see :mod:`hil.results.references`).
+    fault_windows : sequence of (float, float or None, str)
+        The fault plan's windows (start s, end s or None: to the end, kind), shaded on every
+        plot over time.
 
     Returns
     -------
@@ -481,6 +553,7 @@ def run_plots(
                 spec,
                 variant.metrics.settle_band,
                 [m for m in run.metrics if m.get("kind") == "step"],
+                windows=fault_windows,
             )
     series: list[tuple[str, dict[str, Any], FloatArray, FloatArray | None]] = [
         ("true", thick, t, tr.q_true),
@@ -488,10 +561,13 @@ def run_plots(
         ("reference", {"color": _REF, "lw": 0.9, "ls": ":"}, t, ref),
     ]
     series += [(f"{o}: measured", dashed, ot.t, ot.q_meas) for o, ot in beside]
-    _per_joint(*target("angles", "Joint angles over time"), names, "rad", series)
+    w = fault_windows
+    _per_joint(*target("angles", "Joint angles over time"), names, "rad", series, windows=w)
     series = [("true", thick, t, tr.qd_true), (f"{lab}: Kalman estimate", thin, t, tr.v_kf)]
     series += [(f"{o}: true", dashed, ot.t, ot.qd_true) for o, ot in beside]
-    _per_joint(*target("velocities", "Joint velocities over time"), names, "rad/s", series)
+    _per_joint(
+        *target("velocities", "Joint velocities over time"), names, "rad/s", series, windows=w
+    )
     series = [
         (f"{lab}: commanded", thin, t, tr.tau_cmd),
         ("measured (drive's torque actual value)", {"color": _FD, "lw": 0.9}, t, tr.tau_meas),
@@ -499,7 +575,7 @@ def run_plots(
     if _finite(run.tau_true):
         series.insert(0, ("applied (true)", thick, t, run.tau_true))
     series += [(f"{o}: commanded", dashed, ot.t, ot.tau_cmd) for o, ot in beside]
-    _per_joint(*target("torques", "Joint torques over time"), drives, "N·m", series)
+    _per_joint(*target("torques", "Joint torques over time"), drives, "N·m", series, windows=w)
     if _finite(tr.current) and plant.servo:
         cur = np.full((len(t), len(drives)), np.nan)
         cur[:, plant.servo] = tr.current[:, : len(plant.servo)]
@@ -508,6 +584,7 @@ def run_plots(
             drives,
             "A",
             [("motor current", thin, t, cur)],
+            windows=w,
         )
     velocity_estimate_plot(
         *target("velocity_estimate", "Velocity estimates against the true velocity"),
@@ -516,14 +593,17 @@ def run_plots(
         tr.qd_true,
         tr.v_kf,
         tr.v_fd,
+        nis=_nis_of(tr, mech.n),
+        windows=w,
     )
     timing = dict(run.timing) or {"compute_us": np.asarray(tr.compute_s) * 1e6}
     timing_plot(
-        *target("timing", "Per-cycle timing (histograms)"),
+        *target("timing", "Per-cycle timing (histograms and time series)"),
         timing,
         run.baseline_us,
         variant.control.period_s,
         realtime=run.realtime,
+        windows=w,
     )
     if _finite(run.bus_load_pct):
         bus_load_plot(
@@ -531,6 +611,7 @@ def run_plots(
             np.asarray(run.bus_load_pct, dtype=float),
             variant.control.period_s,
             spec,
+            windows=w,
         )
     q_draw = tr.q_true if _finite(tr.q_true) else tr.q_meas
     good = np.all(np.isfinite(q_draw), axis=1)
@@ -546,6 +627,12 @@ def run_plots(
     return plots
 
 
+def _nis_of(tr: Any, n: int) -> FloatArray | None:
+    """The trace's NIS per joint (shape (m, n)), None where it has none."""
+    nis = getattr(tr, "nis", None)
+    return nis if nis is not None and np.ndim(nis) == 2 and np.shape(nis)[1] == n else None
+
+
 def velocity_estimate_plot(
     path: Path,
     title: str,
@@ -554,8 +641,13 @@ def velocity_estimate_plot(
     truth: FloatArray,
     kalman: FloatArray,
     fd: FloatArray,
+    *,
+    nis: FloatArray | None = None,
+    windows: Windows = (),
 ) -> None:
-    """Per coordinate: the estimates on the truth (left) and their errors (right), rad/s."""
+    """Per coordinate: the estimates on the truth (left) and their errors (right), rad/s; on
+    the right the ratio of the RMS errors and, with ``nis`` (shape like ``kalman``), the
+    filter's NIS mean and its share inside the 95 % χ² bounds."""
     n = len(names)
     fig, flat = _figure(n, 2, height=2.2, width=WIDTH_IN * 1.25, col_gap_in=1.2, top_in=1.0)
     axes = [flat[2 * j : 2 * j + 2] for j in range(n)]
@@ -570,6 +662,16 @@ def velocity_estimate_plot(
         right.plot(t, e_fd, color=_FD, lw=0.7, alpha=0.8, label=f"finite difference, RMS {rms_fd}")
         right.plot(t, e_kf, color=_KF, lw=1.2, label=f"Kalman, RMS {rms_kf}")
         right.axhline(0.0, color="black", lw=0.6)
+        r_kf, r_fd = rms(e_kf), rms(e_fd)
+        note = f"Kalman / finite difference {format_value(r_kf / r_fd)}" if r_kf and r_fd else ""
+        f = nis_figures(nis[:, j] if nis is not None else None)
+        if f["nis_mean"] is not None:
+            note += (
+                f"; NIS mean {format_value(f['nis_mean'])}, "
+                f"{format_value(f['nis_in_bounds_pct'], ' %')} in its 95 % bounds"
+            )
+        if note:
+            right.text(0.01, 0.04, note, transform=right.transAxes, fontsize=7, va="bottom")
         right.set_ylabel(f"{name} error (rad/s)")
         for ax in (left, right):
             ax.grid(alpha=0.3)
@@ -578,6 +680,7 @@ def velocity_estimate_plot(
     axes[-1][1].set_xlabel("time (s)")
     axes[0][0].set_title("estimates and the true velocity", fontsize=9)
     axes[0][1].set_title("estimate − true", fontsize=9)
+    _shade(flat, windows)
     _save(fig, path, title)
 
 

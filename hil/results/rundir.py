@@ -6,8 +6,13 @@ A bus run (``hil run``) writes:
 ``run.json``                what was run (scenario, variant, mode, bus, overrides)
 ``control.npz``, ``.json``  the controller's per-cycle records and its summary
 ``truth.npz``, ``.npz.json`` the emulator's true states and its per-cycle bus load
+``control.rows``,           the same records as written during the run (:class:`RowsWriter`,
+``truth.rows``              every 0.25 s of run time); removed once the ``.npz`` is written, left
+                            by a process that was killed (the report reads them then)
 ``frames.blf``, ``.blf.json`` every frame on the bus, and the recorder's summary
 ``control_reference.npz``   what the law followed (the controller's, beside its records)
+``incidents.json``          the controller's watch over the nodes: incidents, EMCYs, node
+                            state changes, malformed frames (written as they happen)
 ``offline.json``            the same variant run offline (report); ``offline_trace.npz``,
                             ``offline_reference.npz``
 ``report.json``, ``.md``    the report; ``bus_load_per_cycle.npy``; ``plots/*.png``
@@ -24,9 +29,12 @@ report, which says what it lacks).
 
 from __future__ import annotations
 
+import fnmatch
 import json
 import os
-from dataclasses import dataclass
+import shutil
+import zipfile
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +46,7 @@ __all__ = [
     "BUS_LOAD_PER_CYCLE",
     "CONTROL",
     "FRAMES_LOG",
+    "INCIDENTS",
     "OFFLINE_REFERENCE",
     "OFFLINE_REPORT",
     "OFFLINE_TRACE",
@@ -45,19 +54,26 @@ __all__ = [
     "PROGRESS",
     "REPORT_JSON",
     "REPORT_MD",
+    "RUN_FILES",
     "RUN_JSON",
     "SCHEMA_VERSION",
     "TRUTH",
+    "RowsWriter",
     "Trace",
+    "clear_run_dir",
     "json_default",
     "load_json",
     "load_npz",
+    "load_records",
+    "load_rows",
     "load_trace",
+    "process_file",
     "process_log",
     "ready_file",
     "recording_file",
     "reference_file",
     "reference_path",
+    "rows_path",
     "sidecar_path",
     "summary_path",
     "trace_file",
@@ -78,14 +94,77 @@ FRAMES_LOG = "frames.blf"
 OFFLINE_REPORT = "offline.json"
 OFFLINE_TRACE = "offline_trace.npz"
 OFFLINE_REFERENCE = "offline_reference.npz"
+#: the controller's watch over the nodes (:mod:`drives.watch`), written when an event occurs
+INCIDENTS = "incidents.json"
 REPORT_JSON = "report.json"
 REPORT_MD = "report.md"
 BUS_LOAD_PER_CYCLE = "bus_load_per_cycle.npy"
 PLOTS_DIR = "plots"
+#: what the emulator applied of the fault plan and observed (:mod:`hil.results.fault_log`)
+FAULT_LOG = "faults.json"
+#: the fault-free lockstep run ``hil run`` makes beside a run with a fault plan: a run directory
+#: of its own inside the run's (its ``report.json`` is the report's ``reference``)
+REFERENCE_RUN = "reference_run"
+#: what ``hil run`` did of a plan's ``stall`` faults (``supervisor.ControllerStalls``)
+STALLS = "stalls.json"
 
 
 #: the controller's progress (``cycles_done cycles_planned``), for the supervisor
 PROGRESS = ".progress"
+
+
+#: what a bus run leaves in its directory (names and shell patterns of :func:`fnmatch.fnmatch`):
+#: what ``hil run --overwrite`` clears before a run
+RUN_FILES = (
+    RUN_JSON,
+    "control.*",
+    "control_reference.npz",
+    "truth.*",
+    "frames.blf",
+    "frames.blf.json",
+    "offline*",
+    "report.json",
+    "report.md",
+    BUS_LOAD_PER_CYCLE,
+    PLOTS_DIR,
+    "*.rrd",
+    "*.log",
+    ".progress*",
+    ".*.ready",
+    "*.process.json",
+    ".*.tmp",
+    INCIDENTS,
+    FAULT_LOG,
+    REFERENCE_RUN,
+    STALLS,
+)
+
+
+def clear_run_dir(out: Path) -> list[str]:
+    """Remove an earlier bus run's files from ``out`` (:data:`RUN_FILES`); returns their names.
+
+    Returns the names of what else is there instead, removing nothing, where ``out`` holds
+    anything that is not a run's file (it is then not a run directory, and not the bench's to
+    clear). Nothing to do where ``out`` does not exist.
+    """
+    if not out.is_dir():
+        return []
+    entries = sorted(out.iterdir())
+    foreign = [e.name for e in entries if not any(fnmatch.fnmatch(e.name, p) for p in RUN_FILES)]
+    if foreign:
+        return foreign
+    for e in entries:
+        if e.is_dir() and not e.is_symlink():
+            shutil.rmtree(e)
+        else:
+            e.unlink()
+    return []
+
+
+def process_file(role: str) -> str:
+    """How the OS scheduled a process of the run (policy, priority, nice, affinity: each
+    process writes its own, once it runs as it will)."""
+    return f"{role}.process.json"
 
 
 def ready_file(role: str) -> str:
@@ -126,6 +205,82 @@ def sidecar_path(path: Path | str) -> Path:
     return path.with_name(path.name + ".json")
 
 
+def rows_path(records: Path) -> Path:
+    """The records a process writes as it goes, beside its ``.npz`` (``control.npz`` ->
+    ``control.rows``, ``truth.npz`` -> ``truth.rows``): see :class:`RowsWriter`."""
+    return Path(records).with_suffix(".rows")
+
+
+class RowsWriter:
+    """Per-cycle records appended to a file in batches, so that a killed process leaves them.
+
+    The file is a sequence of ``.npy`` arrays (:mod:`numpy.lib.format`), one per batch, each a
+    structured array with one field per record (its shape per row: ``t`` a scalar, ``position``
+    ``(n,)``); each batch goes to the OS in one :meth:`append` (a few ``write`` calls, no
+    ``fsync``), so that a process killed with SIGKILL loses only the rows not yet appended.
+    :func:`load_rows` reads it back, up to the last complete batch.
+
+    Raises
+    ------
+    OSError
+        The file cannot be created or written (a full disk: ``ENOSPC``).
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self._file = self.path.open("wb")
+
+    def append(self, columns: dict[str, np.ndarray]) -> None:
+        """One batch: ``columns`` maps each record's name to its rows (equal lengths)."""
+        m = len(next(iter(columns.values()))) if columns else 0
+        if m == 0 or self._file.closed:
+            return
+        dtype = np.dtype([(k, v.dtype, v.shape[1:]) for k, v in columns.items()])
+        block = np.empty(m, dtype)
+        for k, v in columns.items():
+            block[k] = v
+        np.lib.format.write_array(self._file, block, allow_pickle=False)
+        self._file.flush()
+
+    def close(self, *, remove: bool = False) -> None:
+        """Close the file (and remove it: once the complete records are written elsewhere)."""
+        self._file.close()
+        if remove:
+            self.path.unlink(missing_ok=True)
+
+
+def load_rows(path: Path) -> dict[str, np.ndarray] | None:
+    """The rows a :class:`RowsWriter` wrote, up to its last complete batch (a batch cut short
+    by a killed process is left out), or None where there is no complete batch."""
+    blocks: list[np.ndarray] = []
+    try:
+        f = Path(path).open("rb")  # noqa: SIM115 (closed below; a missing file is None)
+    except OSError:
+        return None
+    with f:
+        while True:
+            try:
+                block = np.lib.format.read_array(f, allow_pickle=False)
+            except (ValueError, EOFError, OSError):
+                break
+            if blocks and block.dtype != blocks[0].dtype:
+                break
+            blocks.append(block)
+    if not blocks:
+        return None
+    rows = np.concatenate(blocks)
+    return {name: np.ascontiguousarray(rows[name]) for name in rows.dtype.names or ()}
+
+
+def load_records(path: Path) -> tuple[dict[str, Any] | None, bool]:
+    """A process's records: its ``.npz`` (complete), else the rows it wrote as it went
+    (:func:`rows_path`, partial); returns ``(records or None, complete)``."""
+    z = load_npz(path)
+    if z is not None:
+        return z, True
+    return load_rows(rows_path(path)), False
+
+
 def summary_path(records: Path) -> Path:
     """The ``.json`` summary beside a process's ``.npz`` records."""
     return records.with_suffix(".json")
@@ -145,6 +300,9 @@ class Trace:
     tau_meas: FloatArray
     current: FloatArray
     compute_s: FloatArray
+    #: each joint's normalised innovation squared of the estimator (NaN: no correction); shape
+    #: (0, 0) where not recorded (an older trace)
+    nis: FloatArray = field(default_factory=lambda: np.zeros((0, 0)))
 
     def save(self, path: Path) -> None:
         np.savez_compressed(path, **vars(self))
@@ -162,7 +320,7 @@ def load_npz(path: Path) -> dict[str, Any] | None:
     try:
         with np.load(path, allow_pickle=False) as z:
             return dict(z)
-    except (OSError, ValueError):
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile):  # a file cut short: a full disk
         return None
 
 

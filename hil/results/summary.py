@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from typing import Any
 
-__all__ = ["format_run_summary", "format_summary", "format_value"]
+__all__ = ["disturbance_comparison", "format_run_summary", "format_summary", "format_value"]
 
 
 def format_value(v: Any, unit: str = "", digits: int = 3) -> str:
@@ -133,15 +134,91 @@ def _figure_tables(report: dict[str, Any]) -> list[str]:
                 format_value(e["resolution_rad"], " rad"),
                 format_value(e["kalman_rms_rad_s"], " rad/s"),
                 format_value(e["finite_difference_rms_rad_s"], " rad/s"),
+                format_value(e.get("ratio"), ""),
+                format_value(e.get("nis_mean"), ""),
+                format_value(e.get("nis_in_bounds_pct"), " %"),
+                format_value(e.get("chatter_nm"), " N·m"),
             ]
             for e in est
         ]
         out += [
             "",
             "velocity estimate (RMS error against the true velocity)",
-            _table(rows, ["variant", "joint", "encoder step", "Kalman", "finite difference"]),
+            _table(
+                rows,
+                [
+                    "variant",
+                    "joint",
+                    "encoder step",
+                    "Kalman",
+                    "finite difference",
+                    "ratio",
+                    "NIS mean",
+                    "NIS in 95 % bounds",
+                    "chatter",
+                ],
+            ),
         ]
     return out
+
+
+def disturbance_comparison(
+    records: Mapping[str, Sequence[Mapping[str, Any]]], *, fault: int | None = None
+) -> dict[str, Any]:
+    """Which variant rejects a load better, from each variant's ``disturbance`` records (the
+    reports of runs of one scenario and fault plan, :mod:`hil.results.disturbance`).
+
+    Per variant: ``peak_deviation_rad``, the largest ``|peak_deviation|`` over its joints
+    (rad), and ``recovery_time_s``, the longest recovery back into the band (s; None where a
+    joint did not recover by the end of its run, which ranks last). ``by_peak_deviation`` and
+    ``by_recovery_time`` name the best variant by each (ties: the first given);
+    ``better`` the one best by both, or None where they disagree; ``text`` says it in a
+    sentence. ``fault``: compare that fault's records only (default: every record).
+
+    Raises
+    ------
+    ValueError
+        ``records`` is empty, or a variant has no record (of ``fault``).
+    """
+    if not records:
+        raise ValueError("disturbance_comparison: no variant to compare")
+    per: dict[str, dict[str, float | None]] = {}
+    for name, recs in records.items():
+        mine = [r for r in recs if fault is None or r.get("fault") == fault]
+        if not mine or any(r.get("peak_deviation") is None for r in mine):
+            raise ValueError(f"disturbance_comparison: variant {name!r} has no disturbance record")
+        recoveries = [r.get("recovery_time_s") for r in mine]
+        per[name] = {
+            "peak_deviation_rad": max(abs(float(r["peak_deviation"])) for r in mine),
+            "recovery_time_s": (
+                None
+                if any(x is None for x in recoveries)
+                else max(float(x) for x in recoveries if x is not None)
+            ),
+        }
+
+    def recovery(name: str) -> float:
+        rec = per[name]["recovery_time_s"]
+        return math.inf if rec is None else rec
+
+    names = list(per)
+    by_peak = min(names, key=lambda n: per[n]["peak_deviation_rad"] or 0.0)
+    by_rec = min(names, key=recovery)
+    better = by_peak if by_peak == by_rec else None
+    if better is not None:
+        text = f"{better} rejects the load better (smallest peak deviation and fastest recovery)"
+    else:
+        text = (
+            f"no variant is better on both: {by_peak} has the smallest peak deviation, "
+            f"{by_rec} the fastest recovery"
+        )
+    return {
+        "variants": per,
+        "by_peak_deviation": by_peak,
+        "by_recovery_time": by_rec,
+        "better": better,
+        "text": text,
+    }
 
 
 def format_run_summary(report: dict[str, Any]) -> str:
@@ -186,7 +263,16 @@ def format_run_summary(report: dict[str, Any]) -> str:
         out.append(
             f"spec {v['target']:<28} {v['what']:<40} {format_value(v['value'])} <= "
             f"{format_value(v['limit'])}: {'pass' if v['pass'] else 'FAIL'}"
+            + (f" ({v['reason']})" if v.get("reason") else "")
         )
+    ref = report.get("reference")
+    if ref:
+        out += [
+            "",
+            f"fault-free reference run (lockstep, {ref.get('run_dir')}): {ref.get('outcome')}, "
+            f"{ref.get('incidents')} incident(s)",
+        ]
+        out += "\n".join(_figure_tables({"metrics": ref.get("metrics") or []})).splitlines()[1:]
     if report.get("run_dir"):
         out.append(f"run directory: {report['run_dir']}")
     return "\n".join(out)

@@ -42,12 +42,14 @@ from hil.transport.loopback import (
 
 __all__ = [
     "DEFAULT_LOOPBACK",
+    "HIL_VCAN_HINT",
     "VCAN_HINT",
     "BusSpec",
     "TransportStatus",
     "available_transports",
     "bus_kernel_drops",
     "default_bus_spec",
+    "local_frames_are_rx",
     "open_bus",
     "run_bus_spec",
     "socketcan_interfaces",
@@ -57,6 +59,11 @@ __all__ = [
 #: How to make a virtual SocketCAN interface on a kernel that has the vcan module.
 VCAN_HINT = (
     "sudo modprobe vcan && sudo ip link add dev vcan0 type vcan && sudo ip link set up vcan0"
+)
+#: How to get vcan interfaces on a kernel without CAN (the user-mode kernel, ``hil vcan``).
+HIL_VCAN_HINT = (
+    "or run any command with vcan0 and vcan1 of its own in a user-mode kernel: "
+    "hil vcan -- COMMAND (needs: apt-get install user-mode-linux kmod iproute2)"
 )
 
 _SYS_NET = Path("/sys/class/net")
@@ -238,10 +245,25 @@ def _open_hint(spec: BusSpec, err: BaseException) -> str:
         return ""
     supported, why = socketcan_support()
     if not supported:
-        return f" ({why}; use --bus loopback:NAME)"
+        return f" ({why}; use --bus loopback:NAME, or hil vcan -- COMMAND for a vcan0)"
     if spec.channel not in socketcan_interfaces():
         return f" (no CAN interface {spec.channel!r} here; create one: {VCAN_HINT})"
     return ""
+
+
+def local_frames_are_rx(spec: BusSpec) -> bool:
+    """The ``is_rx`` a frame carries when another bus object of this host sent it on ``spec``.
+
+    - loopback: True (as a frame from another node of a physical bus); an own frame echoed with
+      ``receive_own_messages`` comes back False.
+    - SocketCAN: False. The kernel flags every frame created on the local host
+      (``MSG_DONTROUTE``; the kernel's SocketCAN documentation, "RAW socket returned message
+      flags"), and python-can reads that flag as "sent", so on vcan no frame is ``is_rx``; on a
+      physical interface frames from other nodes on the wire are True, those of other local
+      sockets False.
+    - any other interface: True (frames from the wire).
+    """
+    return spec.interface != "socketcan"
 
 
 def bus_kernel_drops(bus: can.BusABC) -> int | None:
@@ -309,7 +331,9 @@ def _loopback_status() -> TransportStatus:
 def _socketcan_status() -> TransportStatus:
     supported, why = socketcan_support()
     if not supported:
-        return TransportStatus("socketcan", False, why, (), f"on a kernel with vcan: {VCAN_HINT}")
+        return TransportStatus(
+            "socketcan", False, why, (), f"on a kernel with vcan: {VCAN_HINT}; {HIL_VCAN_HINT}"
+        )
     names = socketcan_interfaces()
     if not names:
         return TransportStatus(

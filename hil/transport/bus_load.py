@@ -18,7 +18,7 @@ import can
 
 from hil.transport.bus_timing import Frame, frame_bits
 
-__all__ = ["CycleLoad", "cycle_loads", "frames_by_cycle", "wire_bits"]
+__all__ = ["CycleLoad", "cycle_load", "cycle_loads", "frames_by_cycle", "wire_bits"]
 
 
 @dataclass(frozen=True)
@@ -37,16 +37,25 @@ def wire_bits(arbitration_id: int, data: bytes, extended: bool) -> int:
     return frame_bits(Frame(arbitration_id, data, is_extended_id=extended))
 
 
+def cycle_load(frames: int, bits: int, *, bitrate: float, period: float) -> CycleLoad:
+    """The load of one cycle of ``frames`` frames and ``bits`` bits on the wire."""
+    t = bits / bitrate
+    return CycleLoad(frames, bits, 100.0 * t / period, t <= period)
+
+
 def cycle_loads(
     cycles: Iterable[Sequence[tuple[int, bytes, bool]]], *, bitrate: float, period: float
 ) -> list[CycleLoad]:
     """Load of each cycle, given its frames as ``(id, data, extended)``."""
-    out = []
-    for frames in cycles:
-        bits = sum(wire_bits(i, d, e) for i, d, e in frames)
-        t = bits / bitrate
-        out.append(CycleLoad(len(frames), bits, 100.0 * t / period, t <= period))
-    return out
+    return [
+        cycle_load(
+            len(frames),
+            sum(wire_bits(i, d, e) for i, d, e in frames),
+            bitrate=bitrate,
+            period=period,
+        )
+        for frames in cycles
+    ]
 
 
 def frames_by_cycle(

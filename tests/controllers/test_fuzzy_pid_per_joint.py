@@ -44,7 +44,7 @@ def test_per_joint_splits_lists_and_shares_scalars_and_pairs() -> None:
         ({"e0": [0.1, 0.2]}, {}, r"fuzzy\.e0 needs one value or 3 \(one per joint: a, b, c\)"),
         ({"e_universe": [[-1, 1]] * 4}, {}, r"fuzzy\.e_universe needs one value or 3"),
         ({}, {"kp": [1.0, 2.0, 3.0, 4.0]}, r"pid\.kp needs one value or 3"),
-        ({"e0": [0.1, -0.2, 0.3]}, {}, r"e0 .* must be >= 0 \(joint b\)"),
+        ({"e0": [0.1, -0.2, 0.3]}, {}, r"fuzzy\.e0 .* must be a finite number >= 0 \(joint b\)"),
         ({"e_universe": [[-1, 1], [1, 2], [-1, 1]]}, {}, r"e_universe .*\(joint b\)"),
     ],
 )

@@ -21,11 +21,13 @@ from drives.client import (
     Identity,
     PdoConfig,
     Setpoint,
+    reenable_controlword,
 )
 from drives.device import Cia402Drive, Cia406Encoder
 from drives.nmt import NmtState
 from drives.process_image import Actuals, EncoderActuals
 from hil.core.errors import BusTimeoutError, ConfigError, ProtocolError
+from hil.testing import eds_without
 
 DRIVE = 5
 ENCODER = 9
@@ -273,3 +275,42 @@ def test_controller_style_walk_over_pdos(network, nodes) -> None:
     network.notifier.remove_listener(reader)
     assert state is Cia402State.OPERATION_ENABLED
     assert drive.state is Cia402State.OPERATION_ENABLED
+
+
+def test_optional_gear_ratio_and_resolution_are_taken_from_the_fallback(
+    network, pump, tmp_path
+) -> None:
+    from drives.client import DriveScaling
+
+    eds = eds_without("drive", tmp_path / "lean_drive.eds", 0x6091, 0x608F)
+    drive = Cia402Drive(DRIVE, clock=pump.clock, send=pump.bus.send, eds=eds)
+    pump.start(drive)
+    client = DriveClient(network, DriveStartup(DRIVE))
+    client.reset_and_wait()
+    with pytest.raises(ProtocolError, match=r"0x6091 \(gear ratio\) and 0x608F .* absent"):
+        client.read_scaling()
+    fallback = DriveScaling(2.3, 10.0, 1234, increments_per_rev=4096.0, gear_ratio=16.0)
+    s = client.read_scaling(fallback=fallback)
+    assert (s.gear_ratio, s.increments_per_rev) == (16.0, 4096.0)
+    assert s.absent == ("0x6091 (gear ratio)", "0x608F (position encoder resolution)")
+    # what the drive has is read from it, not from the fallback
+    assert s.max_torque_permille == client.read(0x6072, 0, 0x0006) != 1234
+    assert s.rated_torque_nm == client.read(0x6076, 0, 0x0007) / 1000.0
+    assert client.read_optional(0x6091, 1, 0x0007) is None
+    assert client.read_optional(0x6076, 0, 0x0007) is not None
+
+
+def test_reenable_controlword_resets_a_fault_at_the_callers_rate_then_enables() -> None:
+    """From FAULT: the rising edge of bit 7 (0x0080), held while no new reset is allowed (no new
+    edge), bit 7 low then high again when allowed; then shutdown, switch on, enable operation."""
+    fault, sod, rtso, so, oe = 0x0008, 0x0040, 0x0021, 0x0023, 0x0027
+    assert reenable_controlword(fault, 0x000F, reset_allowed=True) == 0x0080
+    assert reenable_controlword(fault, 0x0080, reset_allowed=False) == 0x0080  # held: no edge
+    assert reenable_controlword(fault, 0x0080, reset_allowed=True) == 0x0000  # bit 7 low first
+    assert reenable_controlword(fault, 0x0000, reset_allowed=True) == 0x0080  # the edge again
+    assert reenable_controlword(fault, 0x0000, reset_allowed=False) == 0x0000
+    assert reenable_controlword(sod, 0x0080, reset_allowed=False) == 0x0006
+    assert reenable_controlword(rtso, 0x0006, reset_allowed=False) == 0x0007
+    assert reenable_controlword(so, 0x0007, reset_allowed=False) == 0x000F
+    assert reenable_controlword(oe, 0x000F, reset_allowed=False) == 0x000F
+    assert reenable_controlword(0xFFFF, 0x0006, reset_allowed=True) == 0x0006  # no state: held

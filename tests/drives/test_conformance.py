@@ -139,8 +139,11 @@ def test_pdo_configuration_and_one_cycle_latch(network, served) -> None:
 def test_base_node_402_walks_switches_modes_and_resets_faults(network, served) -> None:
     drive, _ = served
     node = base_node_402(network, DRIVE)
-    network.sync.start(0.005)
-    node.rpdo[1].start(0.005)
+    # 50 Hz: the drive, canopen's notifier and this test share one process (one GIL); at 200 Hz
+    # the SYNCs and RPDOs that the kernel sends on its own clock (BCM) outran the drive in CI's
+    # one-CPU user-mode kernel, whose socket then dropped the SDO request among them
+    network.sync.start(0.02)
+    node.rpdo[1].start(0.02)
     try:
         for mode in CYCLIC_MODES:
             node.op_mode = mode

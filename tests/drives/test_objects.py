@@ -17,10 +17,18 @@ U8, U16, U32, I8, I16, I32 = 0x5, 0x6, 0x7, 0x2, 0x3, 0x4
 
 def test_eds_path_kinds() -> None:
     assert drives.eds_path() == eds_path("drive")
-    assert drives.eds_path().name == "servo_drive.eds"
-    assert drives.eds_path("encoder").name == "encoder.eds"
+    assert Path(drives.eds_path()).name == "servo_drive.eds"
+    assert Path(drives.eds_path("encoder")).name == "encoder.eds"
     for kind in ("drive", "encoder"):
-        assert drives.eds_path(kind).is_file()
+        assert Path(drives.eds_path(kind)).is_file()
+
+
+@pytest.mark.parametrize("kind", ["drive", "encoder"])
+def test_eds_path_goes_to_canopen_as_it_is(kind: str) -> None:
+    """canopen's import_od takes a str, not a Path: what eds_path returns works unconverted."""
+    od = import_od(drives.eds_path(kind), 7)
+    assert _var(od, 0x1000).default == (0x00020192 if kind == "drive" else 0x00020196)
+    assert canopen.RemoteNode(7, drives.eds_path(kind)).id == 7
 
 
 def test_eds_path_unknown_kind_names_the_choices() -> None:

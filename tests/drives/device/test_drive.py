@@ -119,6 +119,32 @@ def test_velocity_and_position_clamps(bench, drive) -> None:
     assert bench.read(ID, 0x6041) & 0x0800
 
 
+@pytest.mark.parametrize(
+    ("position", "velocity", "target", "applied"),
+    [
+        (400, 0, 100, 100),  # inside the limits: as commanded
+        (500, 0, 100, 0),  # at the upper limit: no torque outward ...
+        (600, 0, 100, 0),  # ... nor beyond it
+        (600, 0, -100, -100),  # back inward: as commanded
+        (-500, 0, -100, 0),  # at the lower limit
+        (0, 1001, 100, 0),  # faster than 0x607F: no torque along the motion
+        (0, 1001, -100, -100),  # braking: as commanded
+        (0, -1001, -100, 0),
+    ],
+)
+def test_cst_honours_the_software_and_speed_limits(
+    bench, drive, plant, position: int, velocity: int, target: int, applied: int
+) -> None:
+    assert bench.write(ID, 0x607F, 0, 1000, 4) == 0
+    assert bench.write(ID, 0x607D, 1, -500, 4) == 0
+    assert bench.write(ID, 0x607D, 2, 500, 4) == 0
+    plant.actuals = Actuals(position_inc=position, velocity_inc_s=velocity)
+    _enable(bench, 10)
+    assert bench.write(ID, 0x6071, 0, target, 2) == 0
+    assert drive.command.torque_permille == applied
+    assert bool(bench.read(ID, 0x6041) & 0x0800) == (applied != target)
+
+
 def test_csp_target_reached_and_following_error(bench, drive, plant) -> None:
     assert bench.write(ID, 0x6065, 0, 1000, 4) == 0
     _enable(bench, 8)
@@ -318,6 +344,27 @@ def test_fault_after_connection_loss_is_reset_only_when_the_master_is_back(bench
     _cw(bench, 0x80)
     assert state_of(drive) is S.FAULT  # heartbeat still missing
     bench.exchange("701#05")
+    _cw(bench, 0x00)
+    _cw(bench, 0x80)
+    assert state_of(drive) is S.SWITCH_ON_DISABLED
+
+
+def test_a_fault_from_bus_off_is_reset_once_the_master_starts_the_node_again(bench, drive) -> None:
+    """Out of bus off (EMCY 0x8140, a communication error): PRE-OPERATIONAL (0x1029) and FAULT
+    (0x6007 = 1); the fault reset is refused while the error lasts, the master's NMT start ends
+    it (EMCY 0x0000), then the reset edge is accepted."""
+    _enable(bench, 10)
+    bench.exchange("000#0105")
+    bench.received()
+    drive.bus_off_recovered(bench.clock())
+    sent = bench.received()
+    assert "085#4081110000000000" in sent  # EMCY 0x8140, error register 0x11
+    assert state_of(drive) is S.FAULT
+    _cw(bench, 0x00)
+    _cw(bench, 0x80)
+    assert state_of(drive) is S.FAULT  # the communication error lasts
+    started = bench.exchange("000#0105")
+    assert any(f.startswith("085#0000") for f in started), started  # EMCY 0x0000: error reset
     _cw(bench, 0x00)
     _cw(bench, 0x80)
     assert state_of(drive) is S.SWITCH_ON_DISABLED

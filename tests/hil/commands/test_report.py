@@ -23,8 +23,20 @@ SCENARIOS = REPO / "scenarios"
 REBUILT = ("report.json", "report.md", "bus_load_per_cycle.npy", "plots")
 
 
+#: what a rebuilt report measures again: its own time and its plots' (the run's phases stay)
+REMEASURED = ("report", "plots")
+
+
 def _strip(report: dict[str, Any]) -> dict[str, Any]:
-    return {k: v for k, v in report.items() if k != "run_dir"}
+    out = {k: v for k, v in report.items() if k != "run_dir"}
+    out["phases_s"] = {k: v for k, v in out["phases_s"].items() if k not in REMEASURED}
+    return out
+
+
+def _markdown(path: Path) -> str:
+    return "\n".join(
+        line for line in path.read_text().splitlines() if "Where the wall time went" not in line
+    )
 
 
 def test_bus_run_rebuilt_from_its_files(motor_bus_run: Any, tmp_path: Path) -> None:
@@ -44,12 +56,43 @@ def test_bus_run_rebuilt_from_its_files(motor_bus_run: Any, tmp_path: Path) -> N
     assert cli.returncode == 0, cli.stderr
     again = json.loads(cli.stdout)
     assert _strip(again) == _strip(report)
-    assert json.loads((copy / "report.json").read_text()) == json.loads(
-        (out / "report.json").read_text()
+    assert _strip(json.loads((copy / "report.json").read_text())) == _strip(
+        json.loads((out / "report.json").read_text())
     )
+    assert set(again["phases_s"]) == set(report["phases_s"])
     for p in report["plots"]:
         assert (copy / p["file"]).stat().st_size > 15_000
-    assert (copy / "report.md").read_text() == (out / "report.md").read_text()
+    assert _markdown(copy / "report.md") == _markdown(out / "report.md")
+
+
+def test_a_frames_log_with_lost_frames_fails_its_verdict(
+    motor_bus_run: Any, tmp_path: Path
+) -> None:
+    """Every run with a recorder is judged on its log being whole: where the recorder's socket
+    dropped frames (its sidecar says how many), ``frames_log_complete`` fails (``hil run`` exits
+    3 then, as for any target that fails)."""
+    report, out = motor_bus_run
+    (complete,) = [v for v in report["verdicts"] if v["target"] == "frames_log_complete"]
+    assert complete["pass"]
+    assert complete["value"] == 0
+    copy = tmp_path / "run"
+    shutil.copytree(out, copy)
+    sidecar = copy / "frames.blf.json"
+    recorded = json.loads(sidecar.read_text())
+    sidecar.write_text(json.dumps({**recorded, "kernel_drops": 17}))
+    cli = subprocess.run(
+        [sys.executable, "-m", "hil", "report", str(copy), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert cli.returncode == 0, cli.stderr
+    again = json.loads(cli.stdout)
+    (lost,) = [v for v in again["verdicts"] if v["target"] == "frames_log_complete"]
+    assert not lost["pass"]
+    assert lost["value"] == 17
+    assert "dropped 17 frames" in lost["reason"]
+    assert any(f.startswith("frames_log_complete") for f in again["spec_failed"])
 
 
 def test_offline_run_rebuilt_from_its_traces(tmp_path: Path) -> None:

@@ -51,6 +51,10 @@ def test_minimal_scenario_defaults(tmp_path: Path) -> None:
     v = load_scenario(_write(tmp_path, BASE)).variants[0]
     assert v.control.cycles == 50
     assert v.plant.drives[0].kind == "servo"
+    assert v.control.max_missing_cycles == 3
+    assert v.control.on_fault == "stop"
+    text = BASE.replace("rate_hz = 500.0", 'rate_hz = 500.0\non_fault = "recover"')
+    assert load_scenario(_write(tmp_path, text)).variants[0].control.on_fault == "recover"
 
 
 @pytest.mark.parametrize(
@@ -64,6 +68,18 @@ def test_minimal_scenario_defaults(tmp_path: Path) -> None:
         ),
         (BASE.replace("rate_hz = 500.0", "rate_hz = nan"), r"control\.rate_hz: must be finite"),
         (BASE.replace("rate_hz = 500.0", "rate_hz = -5.0"), r"control\.rate_hz.*must be >= 1"),
+        (
+            BASE.replace("rate_hz = 500.0", "rate_hz = 500.0\nmax_missing_cycles = -1"),
+            r"control\.max_missing_cycles.*must be >= 0",
+        ),
+        (
+            BASE.replace("rate_hz = 500.0", "rate_hz = 500.0\nmax_missing_cycles = 2.5"),
+            r"control\.max_missing_cycles: must be an integer",
+        ),
+        (
+            BASE.replace("rate_hz = 500.0", 'rate_hz = 500.0\non_fault = "retry"'),
+            r"control\.on_fault.*must be one of stop, continue, recover",
+        ),
         (
             BASE.replace('mechanism = "shaft"', 'mechanism = "robot"'),
             r"plant\.mechanism.*must be one of",

@@ -29,8 +29,9 @@ import pytest
 
 from drives import cob_ids
 from drives.trace import format_frame, parse_frame, sdo_download, sdo_upload
-from hil.testing import socketcan_spec
+from hil.testing import scaled, socketcan_spec
 from hil.transport.bus import BusSpec, open_bus, run_bus_spec
+from hil.transport.end_of_cycle import is_end_of_cycle
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parents[2]
@@ -44,7 +45,7 @@ EXCAVATOR = (
     else HERE / "data" / "excavator_step.toml"
 )
 #: how long ``hil emulate`` may take to come up (imports numpy, scipy, canopen) on a loaded host
-READY_TIMEOUT = 30.0
+READY_TIMEOUT = scaled(30.0)  # a first start in hil vcan compiles numba's kernels
 #: how long a frame may take to cross the process boundary before a test calls it lost (s)
 FRAME_TIMEOUT = 2.0
 
@@ -188,11 +189,22 @@ def start_emulator(tmp_path: Path) -> Iterator[Callable[..., EmulatorProcess]]:
 class Wire:
     """A python-can bus of the test's own, for frame-level exchanges with the emulator.
 
-    Frames are written and read as candump text (``"601#4000100000000000"``).
+    Frames are written and read as candump text (``"601#4000100000000000"``). The lockstep
+    end-of-cycle frame (:mod:`hil.transport.end_of_cycle`) is no drive traffic: it is skipped,
+    as a user's tool would (:attr:`end_of_cycle` counts them).
     """
 
     def __init__(self, spec: BusSpec) -> None:
         self.bus = open_bus(spec)
+        self.end_of_cycle = 0
+
+    def _recv(self, timeout: float) -> can.Message | None:
+        deadline = time.monotonic() + timeout
+        while (msg := self.bus.recv(max(0.0, deadline - time.monotonic()))) is not None:
+            if not is_end_of_cycle(msg):
+                return msg
+            self.end_of_cycle += 1
+        return None
 
     def close(self) -> None:
         self.bus.shutdown()
@@ -215,10 +227,10 @@ class Wire:
         out: list[str] = []
         deadline = time.monotonic() + FRAME_TIMEOUT
         while count is not None and len(out) < count:
-            msg = self.bus.recv(max(0.0, deadline - time.monotonic()))
+            msg = self._recv(max(0.0, deadline - time.monotonic()))
             assert msg is not None, f"expected {count} frames, got {out}"
             out.append(format_frame(msg))
-        while (msg := self.bus.recv(quiet)) is not None:
+        while (msg := self._recv(quiet)) is not None:
             out.append(format_frame(msg))
         return out
 
@@ -259,7 +271,7 @@ class Wire:
         before: list[str] = []
         deadline = time.monotonic() + timeout
         while True:
-            msg = self.bus.recv(max(0.0, deadline - time.monotonic()))
+            msg = self._recv(max(0.0, deadline - time.monotonic()))
             assert msg is not None, f"no frame {prefix}... within {timeout} s; got {before}"
             text = format_frame(msg)
             if text.startswith(prefix):

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import queue
 import signal
 import subprocess
@@ -32,6 +31,7 @@ from drives.nmt import sync_message
 from drives.objects import eds_path
 from hil.core.config import load_scenario
 from hil.processes.emulator import SYNC_WATCHDOG_S, Emulator
+from hil.testing import needs_cpus, run_hil, scaled
 from hil.transport.bus import BusSpec
 from hil.transport.bus_load import frames_by_cycle, wire_bits
 from plant_emulator.build import build_mechanism, build_plant
@@ -54,14 +54,7 @@ EXCAVATOR_VARIANT = load_scenario(EXCAVATOR).variants[0]
 
 
 def _hil(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "hil", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env=dict(os.environ, PYTHONUNBUFFERED="1"),
-        check=False,
-    )
+    return run_hil(*args, timeout=timeout)
 
 
 # -- the process ---------------------------------------------------------------------------------
@@ -85,6 +78,45 @@ def test_stops_cleanly_on_a_signal(start_emulator, bus_spec: BusSpec, sig: signa
     assert summary["cycles"] == 0
     assert summary["mode"] == "lockstep"
     assert summary["physics_load"] == 0.0  # held throughout: nothing integrated
+
+
+def test_after_a_file_the_nodes_boot_only_once_it_exists(tmp_path: Path) -> None:
+    """``hil emulate --after FILE`` (how ``hil run`` starts its processes at once): it builds
+    the plant, then stays silent on the bus until FILE exists, then boots its nodes; stopped
+    while it waits, it exits at once, cleanly, having sent nothing."""
+    spec = spec_of("loopback")
+    wire = Wire(spec)
+    procs = []
+    try:
+        for name in ("go", "never"):
+            ready, after = tmp_path / f"{name}.ready", tmp_path / f"{name}.after"
+            cmd = [sys.executable, "-m", "hil", "emulate", str(MOTOR_STEP), "--bus", str(spec)]
+            cmd += ["--ready-file", str(ready), "--after", str(after)]
+            procs.append((subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True), ready, after))
+        time.sleep(3.0)  # both have built their plants by now (about a second here)
+        assert wire.collect() == []  # neither said a word
+        assert not any(ready.exists() for _, ready, _ in procs)
+        go, ready, after = procs[0]
+        after.touch()
+        deadline = time.monotonic() + scaled(10.0)
+        while not ready.exists():
+            assert go.poll() is None, go.stderr
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        frames = wire.collect()
+        assert f"{cob_ids.heartbeat(1):03X}#00" in frames  # the boot-up message, after the file
+        never = procs[1][0]
+        never.send_signal(signal.SIGTERM)
+        _, err = never.communicate(timeout=scaled(10.0))
+        assert never.returncode == 0, err
+        assert "stopped before" in err
+        assert wire.collect() == []  # it never booted
+    finally:
+        wire.close()
+        for proc, _, _ in procs:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+                proc.communicate(timeout=scaled(10.0))
 
 
 def test_bad_arguments_exit_with_a_message_naming_them(tmp_path: Path) -> None:
@@ -187,6 +219,37 @@ def test_target_torque_latched_one_cycle_late_and_clamped(
     assert [bool(sw & 0x0800) for sw in statuswords] == [False] * 8 + [True] * 4
 
 
+def test_a_sync_the_drives_reject_does_not_move_the_plant(
+    start_emulator, bus_spec: BusSpec
+) -> None:
+    """A SYNC of the wrong length (a counter the nodes do not expect) is EMCY 0x8240 from every
+    node and nothing else: no TPDO, and simulated time does not advance (truth rows stay one
+    period apart, one per accepted SYNC)."""
+    emu = start_emulator(GYMNAST, bus_spec)
+    wire = Wire(bus_spec)
+    accepted = 0
+    try:
+        wire.enable_cst(1, 2, 3)
+        wire.send("201#0F002C01")  # 300 per mille: the plant moves while time runs
+        for k in range(10):
+            if k in (3, 4, 7):
+                frames = wire.exchange("080#01", quiet=0.2)
+                # the EMCY when the error comes (k = 3, 7: cleared by the good SYNC between)
+                emcy = [f"08{n}#4082110000000000" for n in (1, 2, 3, 4)] if k != 4 else []
+                assert frames == emcy, frames
+                continue
+            wire.send("080#")
+            wire.wait_for("183#")  # the last drive's TPDO (the encoder is not started)
+            accepted += 1
+    finally:
+        wire.close()
+    emu.stop()
+    t = emu.truth()["t"]
+    period = GYMNAST_VARIANT.control.period_s
+    assert len(t) == accepted
+    np.testing.assert_allclose(t, np.arange(accepted) * period, atol=1e-12)
+
+
 # -- the excavator under an independent master -----------------------------------------------------
 
 
@@ -200,6 +263,7 @@ def _base_node(net: canopen.Network, node_id: int) -> BaseNode402:
     return node
 
 
+@needs_cpus(2, "canopen's SYNC and RPDO threads (250 Hz, wall clock) and the excavator's emulator")
 def test_excavator_driven_by_canopen(start_emulator, bus_spec: BusSpec) -> None:
     """canopen boots the three drives, reads their identity and scaling, configures and enables
     them with BaseNode402, runs them on SYNC; the plant is released and moves; a target torque
@@ -312,6 +376,49 @@ def test_master_heartbeat_loss_switches_the_drives_off_on_time(
     assert not truth["powered"][111:].any()
 
 
+def test_a_mechanism_at_a_singularity_faults_its_drives_and_the_emulator_goes_on(
+    start_emulator, bus_spec: BusSpec
+) -> None:
+    """Lockstep: the bucket's drive at full torque turns the bucket until the excavator's model
+    reaches a singular configuration (the bucket loop folds). There it stops at rest (a physical
+    arm would be at its end stop), every drive sends EMCY 0xFF01 (manufacturer-specific, error
+    register: generic + manufacturer) once and goes to FAULT, the fault cannot be reset while
+    jammed, and the emulator still serves the bus and stops cleanly (it used to die with the
+    model's error, exit 2)."""
+    emu = start_emulator(EXCAVATOR, bus_spec)
+    wire = Wire(bus_spec)
+    cycles: list[list[str]] = []
+    try:
+        _excavator_enabled(wire, heartbeat_ms=0, quick_stop=False)
+        for _ in range(3000):
+            wire.send("201#0F000000", "202#0F000000", "203#0F00E803", "080#")  # 1000 per mille
+            tpdo3, before = wire.wait_for("183#")
+            cycles.append([*before, tpdo3])
+            if is_fault(word(tpdo3)):
+                break
+        wire.send("201#8F000000", "202#8F000000", "203#8F000000", "080#")  # fault reset
+        wire.wait_for("183#")
+        wire.send("080#")
+        after_reset, _ = wire.wait_for("183#")
+        code = wire.sdo_read(1, 0x603F)
+    finally:
+        wire.close()
+    err = emu.stop()
+    emcy = [(k, f) for k, c in enumerate(cycles) for f in c if f[:3] in ("081", "082", "083")]
+    assert emcy, "no EMCY: the mechanism never jammed in 3 s"
+    k_jam = emcy[0][0]
+    assert sorted(f for _, f in emcy) == [f"08{n}#01FF810000000000" for n in (1, 2, 3)]
+    assert {k for k, _ in emcy} == {k_jam}  # all three in the same cycle, once
+    assert code == 0xFF01
+    assert is_fault(word(after_reset))  # still jammed: no reset
+    assert "mechanism jammed" in err
+    assert "singularity" in err
+    truth = emu.truth()
+    assert np.all(truth["qd"][k_jam] == 0)  # at rest where it jammed (then off, it falls)
+    assert not truth["powered"][k_jam + 1 :].any()
+    assert np.all(np.isfinite(truth["q"]))
+
+
 def _excavator_quick_stop(wire: Wire) -> None:
     for node in (1, 2, 3):
         wire.sdo_write(node, 0x6007, 0, 3, 2)
@@ -365,6 +472,7 @@ def test_sync_loss_in_lockstep_lets_simulated_time_run_on(
     assert len(synced) - 50 < 1000  # a stop of less than a second: well inside the stop timeout
 
 
+@needs_cpus(2, "the emulator must keep its SYNC watchdog on time while the test sends SYNCs")
 def test_sync_loss_in_realtime(start_emulator, bus_spec: BusSpec) -> None:
     """Realtime, 0x1006 = 50 ms (SYNC every 10 ms): each drive reports EMCY 0x8100 no sooner
     than 1.5 communication cycle periods after the last SYNC (the loss criterion) and not much

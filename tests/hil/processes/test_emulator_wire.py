@@ -141,6 +141,7 @@ def test_every_node_identifies_itself_to_canopen(master: canopen.Network) -> Non
 ABORTS = [  # what, node, index, sub-index, data to download (None: upload), abort code
     ("object missing", 1, 0x1010, 0, None, 0x06020000),
     ("sub-index missing", 2, 0x1018, 9, None, 0x06090011),
+    ("sub-index of a plain variable", 1, 0x1000, 7, None, 0x06090011),
     ("read-only", 3, 0x1000, 0, b"\0\0\0\0", 0x06010002),
     ("write-only", 1, 0x2001, 0, None, 0x06010001),
     ("length mismatch", 2, 0x1017, 0, b"\x64\0\0\0", 0x06070010),

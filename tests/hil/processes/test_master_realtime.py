@@ -3,11 +3,14 @@
 A TPDO that reaches the master after its cycle's deadline must never pass for the next cycle's:
 here a third bus object sends a drive TPDO reporting FAULT after each cycle's deadline and before
 the next SYNC. The master that took it for the next cycle's feedback would stop the run with
-"reports FAULT"; it must instead tell it by its receive stamp (before the SYNC) and skip it.
+"reports FAULT"; it must instead tell it by its receive stamp (before the SYNC) and skip it. To
+the master's watch such a frame is a second TPDO of node 1 in one SYNC cycle (a duplicate node
+id): with ``on_fault = "continue"`` the run goes on, and the only incident is that one.
 """
 
 from __future__ import annotations
 
+import json
 import struct
 import subprocess
 import sys
@@ -50,6 +53,10 @@ def _inject_after_each_deadline(spec: BusSpec, stop: threading.Event, sent: list
 
 def test_realtime_master_skips_a_tpdo_sent_before_its_sync(tmp_path: Path) -> None:
     spec = spec_of("loopback")
+    scenario = tmp_path / "motor_step.toml"
+    text = MOTOR_STEP.read_text()
+    assert 'on_fault = "stop"' in text
+    scenario.write_text(text.replace('on_fault = "stop"', 'on_fault = "continue"', 1))
     emu = EmulatorProcess(MOTOR_STEP, spec, tmp_path, "realtime", "--rate", str(RATE_HZ))
     stop, sent = threading.Event(), list[int]()
     injector = threading.Thread(target=_inject_after_each_deadline, args=(spec, stop, sent))
@@ -57,9 +64,9 @@ def test_realtime_master_skips_a_tpdo_sent_before_its_sync(tmp_path: Path) -> No
     try:
         control = subprocess.run(
             [
-                *(sys.executable, "-m", "hil", "control", str(MOTOR_STEP)),
+                *(sys.executable, "-m", "hil", "control", str(scenario)),
                 *("--bus", str(spec), "--mode", "realtime", "--rate", str(RATE_HZ)),
-                *("--duration", "2.0"),
+                *("--duration", "2.0", "--out", str(tmp_path / "control.npz")),
             ],
             capture_output=True,
             text=True,
@@ -70,6 +77,9 @@ def test_realtime_master_skips_a_tpdo_sent_before_its_sync(tmp_path: Path) -> No
         stop.set()
         injector.join(10)
         emu.kill()
-    assert "reports FAULT" not in control.stderr, control.stderr[-3000:]
     assert control.returncode == 0, control.stderr[-3000:]
+    events = json.loads((tmp_path / "incidents.json").read_text())
+    # never taken for the next cycle's statusword (FAULT); seen as what it is, a duplicate id
+    assert {i["cause"] for i in events["incidents"]} == {"duplicate_id"}, events["incidents"]
+    assert not any("FAULT" in s.get("cia402", "") for s in events["node_states"])
     assert len(sent) >= 30, f"only {len(sent)} stale TPDOs injected in 100 cycles"

@@ -40,6 +40,19 @@ def test_downward_step_reads_like_an_upward_one() -> None:
     assert up == down
 
 
+def test_cycles_without_a_sample_are_left_out() -> None:
+    """A bus run's first cycles without every node's sample are NaN in the records."""
+    t = np.linspace(0, 3, 3001)
+    y = _second_order(0.4, 10, t)
+    whole = step_figures(t, y, 0.0, 1.0)
+    y_gap = y.copy()
+    y_gap[:5] = np.nan  # near 0 for 5 ms anyway: the figures barely move (the tail is shorter)
+    gap = step_figures(t, y_gap, 0.0, 1.0)
+    for name in ("overshoot_pct", "rise_time_s", "rise_time_10_90_s", "settling_time_s"):
+        assert getattr(gap, name) == pytest.approx(getattr(whole, name), rel=1e-3), name
+    assert step_figures(t, np.full_like(t, np.nan), 0.0, 1.0).overshoot_pct is None
+
+
 def test_never_settling_has_no_settling_time() -> None:
     t = np.linspace(0, 1, 1001)
     y = 1 + 0.5 * np.sin(40 * t)

@@ -19,6 +19,7 @@ from hil.results.plots import (
     mechanism_plot,
     run_plots,
     step_response_plot,
+    timing_plot,
     variants_plot,
 )
 
@@ -189,3 +190,55 @@ def test_drawing_solves_once_and_gives_what_the_mechanism_gives() -> None:
         d = drawing(gym, q)
         np.testing.assert_array_equal(d.joints, gym.joints(q)[1:])
         np.testing.assert_array_equal(tip(gym, q), d.tip)
+
+
+def test_timing_plot_counts_its_overflow_and_shows_the_outlier_in_time(tmp_path: Path) -> None:
+    rng = np.random.default_rng(1)
+    lateness = rng.gamma(4.0, 5.0, 5000)
+    lateness[3210] = 50_000.0  # one stall of 50 ms, far beyond the 99.9th percentile
+    fig = timing_plot(
+        tmp_path / "timing.png",
+        "t",
+        {"sync_lateness_us": lateness, "rpdo_latency_us": rng.gamma(4.0, 50.0, 5000)},
+        None,
+        1e-3,
+        realtime=True,
+    )
+    assert _is_png(tmp_path / "timing.png")
+    hist, series = fig.axes[0], fig.axes[1]
+    legend = hist.get_legend()
+    assert legend is not None
+    labels = [t.get_text() for t in legend.get_texts()]
+    assert any("1 cycle(s) above" in lab for lab in labels), labels
+    (line, marker) = series.get_lines()[:2]
+    assert np.size(line.get_xdata()) == 5000  # every cycle, none clipped
+    assert np.ravel(marker.get_xdata())[0] == pytest.approx(3.21)
+    assert np.ravel(marker.get_ydata())[0] == 50_000.0
+
+
+def _spans(ax: Any) -> list[tuple[float, float]]:
+    """The x extent (data units) of each shaded span on ``ax``."""
+    out = []
+    for p in ax.patches:
+        xs = p.get_patch_transform().transform(p.get_path().vertices)[:, 0]
+        out.append((float(xs.min()), float(xs.max())))
+    return out
+
+
+def test_fault_windows_are_shaded_on_the_time_series(tmp_path: Path) -> None:
+    """A fault plan's windows on the timing plot: shaded on every time series (seconds), not on
+    the histograms (µs); an open window reaches the right edge."""
+    rng = np.random.default_rng(2)
+    timing = {k: rng.gamma(4.0, 5.0, 1000) for k in ("sync_lateness_us", "compute_us")}
+    windows = [(0.2, 0.3, "drive_fault"), (0.7, None, "load_torque")]
+    fig = timing_plot(tmp_path / "t.png", "t", timing, None, 1e-3, windows=windows)
+    hist0, series0, hist1, series1 = fig.axes[:4]
+    for series in (series0, series1):
+        spans = _spans(series)
+        assert spans[0] == pytest.approx((0.2, 0.3))
+        assert spans[1][0] == pytest.approx(0.7)
+        assert spans[1][1] == pytest.approx(series.get_xlim()[1])
+    for hist in (hist0, hist1):  # the histograms' bars are patches too: none spans 0.2..0.3
+        assert (0.2, 0.3) not in [tuple(round(x, 6) for x in s) for s in _spans(hist)]
+    texts = [t.get_text().strip() for t in series0.texts]
+    assert texts == ["drive_fault", "load_torque"]

@@ -25,6 +25,7 @@ from hil.transport.bus import (
     available_transports,
     bus_kernel_drops,
     default_bus_spec,
+    local_frames_are_rx,
     open_bus,
     recv_polling,
     run_bus_spec,
@@ -179,6 +180,7 @@ def test_available_transports_say_why() -> None:
         assert not status["socketcan"].available
         assert status["socketcan"].reason == why
         assert "ip link add dev vcan0 type vcan" in status["socketcan"].hint
+        assert "hil vcan -- COMMAND" in status["socketcan"].hint  # for kernels without vcan
 
 
 def test_hil_bus_command_reports_transports() -> None:
@@ -224,7 +226,9 @@ def test_two_processes_exchange_frames_both_ways(bus_spec: BusSpec, peers: Any) 
     assert [peer.frame_to_dict(r) for r in replies] == [
         peer.frame_to_dict(peer.reply_to(m)) for m in sent
     ]
-    assert all(r.is_rx for r in replies)
+    # a frame of another process: is_rx on loopback (as from another node of a physical bus),
+    # not on vcan (python-can marks every frame made on this host as sent)
+    assert [r.is_rx for r in replies] == [local_frames_are_rx(bus_spec)] * len(sent)
 
 
 def test_no_cross_talk_between_two_buses(
@@ -251,12 +255,13 @@ def test_own_frames_not_echoed_but_heard_by_other_bus_objects(bus_spec: BusSpec)
         open_bus(bus_spec) as listener,
         open_bus(bus_spec, receive_own_messages=True) as own,
     ):
+        others_rx = local_frames_are_rx(bus_spec)
         sender.send(std(0x201, b"\x01"))
         for bus in (listener, own):
             got = bus.recv(2.0)
             assert got is not None
             assert got.arbitration_id == 0x201
-            assert got.is_rx
+            assert got.is_rx is others_rx
         assert sender.recv(0.3) is None  # no echo of its own frame
 
         own.send(std(0x202, b"\x02"))
@@ -268,7 +273,8 @@ def test_own_frames_not_echoed_but_heard_by_other_bus_objects(bus_spec: BusSpec)
             got = bus.recv(2.0)
             assert got is not None
             assert got.arbitration_id == 0x202
-            assert got.is_rx
+            assert got.is_rx is others_rx
+        assert own.recv(0.1) is None  # one echo, not two
 
 
 def test_order_kept_per_sender_with_two_senders(bus_spec: BusSpec, peers: Any) -> None:

@@ -1,0 +1,234 @@
+"""The lockstep wire model (:mod:`hil.processes.lockstep_wire`) on its own: arrivals from the bus
+timing model, the TPDO deadline, the cycle a delayed frame counts in, one sender never reordered,
+and the SYNC from which an RPDO governs as its delay or the master's compute overrun grows (the
+staircases)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import can
+import pytest
+
+from hil.processes.lockstep_wire import LOCKSTEP_TPDO_DEADLINE, LockstepWire
+from hil.transport.bus_load import wire_bits
+
+PERIOD = 1e-3
+BITRATE = 1e6
+
+
+def _tpdo(node: int, fill: int = 0) -> can.Message:
+    return can.Message(arbitration_id=0x180 + node, data=bytes([fill] * 8), is_extended_id=False)
+
+
+def _rpdo(node: int) -> can.Message:
+    return can.Message(arbitration_id=0x200 + node, data=bytes(4), is_extended_id=False)
+
+
+def _wire(delays: dict[tuple[int, int], float] | None = None, compute_us: float = 100.0) -> Any:
+    table = delays or {}
+
+    def delay_of(node: int, cob: int, from_node: bool) -> float:
+        return table.get((node, cob), 0.0)
+
+    return LockstepWire(
+        period_s=PERIOD, bitrate=BITRATE, compute_s=compute_us * 1e-6, delay_of=delay_of
+    )
+
+
+def _sync_s() -> float:
+    return wire_bits(0x080, b"", False) / BITRATE
+
+
+def _slack_s(frames: list[can.Message]) -> float:
+    """Deadline minus the last frame's arrival, the frames back to back after the SYNC."""
+    bits = sum(wire_bits(m.arbitration_id, bytes(m.data), False) for m in frames)
+    return LOCKSTEP_TPDO_DEADLINE * PERIOD - _sync_s() - bits / BITRATE
+
+
+def test_no_delay_every_frame_is_in_the_cycle_in_the_order_sent() -> None:
+    frames = [_tpdo(1), _tpdo(2), _tpdo(3)]
+    in_cycle, late = _wire().burst(0.0, frames, missing=False)
+    assert in_cycle == frames
+    assert late == []
+
+
+@pytest.mark.parametrize("margin_us", [-5.0, 5.0])
+def test_a_tpdo_delayed_past_the_deadline_is_late_just_there(margin_us: float) -> None:
+    """The slack is computed from the bus timing model; a delay 5 µs short of it keeps the
+    TPDO in the cycle, 5 µs past it makes it late (after the end-of-cycle frame)."""
+    frames = [_tpdo(1)]
+    delay = _slack_s(frames) + margin_us * 1e-6
+    in_cycle, late = _wire({(1, 0x181): delay}).burst(0.0, frames, missing=False)
+    assert (len(in_cycle), len(late)) == ((1, 0) if margin_us < 0 else (0, 1))
+
+
+def test_a_tpdo_delayed_past_the_period_counts_in_the_next_cycle() -> None:
+    w = _wire({(1, 0x181): 1.1e-3})
+    first = _tpdo(1, 1)
+    assert w.burst(0.0, [first], missing=False) == ([], [])
+    # the next cycle's own TPDO (same delay) stays behind it: never reordered
+    second = _tpdo(1, 2)
+    in_cycle, late = w.burst(PERIOD, [second], missing=False)
+    assert in_cycle == [first]
+    assert late == []
+
+
+def test_one_senders_frames_are_never_reordered() -> None:
+    """Node 1's first frame is delayed 300 µs, its second not: the second waits behind the
+    first; node 2's frame, undelayed, overtakes both."""
+    a, b, c = (
+        _tpdo(1, 1),
+        can.Message(arbitration_id=0x281, data=bytes(8), is_extended_id=False),
+        _tpdo(2),
+    )
+    w = _wire({(1, 0x181): 300e-6})
+    in_cycle, _ = w.burst(0.0, [a, b, c], missing=False)
+    assert in_cycle == [c, a, b]
+
+
+def _governs_from(delay_us: float, *, overrun_us: float = 0.0) -> int:
+    """The SYNC (after SYNC 0) from which cycle 0's RPDO governs, for an RPDO delay or a
+    compute overrun of cycle 0."""
+    w = _wire({(1, 0x201): delay_us * 1e-6})
+    w.burst(0.0, [_tpdo(1)], missing=False, extra_compute_s=overrun_us * 1e-6)
+    if w.to_node(_rpdo(1), 1):
+        return 1
+    for k in range(1, 10):
+        w.burst(k * PERIOD, [], missing=False)
+        if w.due():
+            return k + 1
+    raise AssertionError("never heard")
+
+
+def test_rpdo_delay_staircase() -> None:
+    """Below the slack to the next SYNC nothing changes; past it, each period of delay costs
+    one SYNC (CiA 301: a target received after SYNC k governs from SYNC k+1)."""
+    tpdo_bits = wire_bits(0x181, bytes(8), False)
+    rpdo_bits = wire_bits(0x201, bytes(4), False)
+    arrival = _sync_s() + (tpdo_bits + rpdo_bits) / BITRATE + 100e-6  # compute 100 µs
+    slack_us = (PERIOD - arrival) * 1e6
+    assert _governs_from(0.0) == 1
+    assert _governs_from(slack_us - 1) == 1
+    assert _governs_from(slack_us + 1) == 2
+    assert _governs_from(slack_us + 1000 - 1) == 2
+    assert _governs_from(slack_us + 1000 + 1) == 3
+
+
+def test_overrun_staircase() -> None:
+    """The master's compute overrun (the fault plan's ``overrun``) moves its RPDO as a delay of
+    the same size does: below the slack nothing changes, past it each period costs one SYNC."""
+    tpdo_bits = wire_bits(0x181, bytes(8), False)
+    rpdo_bits = wire_bits(0x201, bytes(4), False)
+    slack_us = (PERIOD - _sync_s() - (tpdo_bits + rpdo_bits) / BITRATE - 100e-6) * 1e6
+    assert _governs_from(0.0, overrun_us=slack_us - 1) == 1
+    assert _governs_from(0.0, overrun_us=slack_us + 1) == 2
+    assert _governs_from(0.0, overrun_us=slack_us + 1000 - 1) == 2
+    assert _governs_from(0.0, overrun_us=slack_us + 1000 + 1) == 3
+
+
+def test_an_rpdo_computed_after_the_next_sync_does_not_hold_it() -> None:
+    """Cycle 0's compute overruns past SYNC 1 (1.4 ms): its two RPDOs go behind SYNC 1, one
+    after the other, and are heard after it (both arrive before SYNC 2); SYNC 1's burst is on
+    the wire as early as without the overrun (the SYNC producer does not wait for a compute
+    that has not ended). An RPDO whose compute ends just before SYNC 1 does hold the wire:
+    SYNC 1 waits for it."""
+
+    def tpdo_bits(cob: int) -> int:
+        return wire_bits(cob, bytes(8), False)
+
+    tpdo_s = tpdo_bits(0x181) / BITRATE
+    rpdo_s = wire_bits(0x201, bytes(4), False) / BITRATE
+    w = _wire()
+    w.burst(0.0, [_tpdo(1), _tpdo(2)], missing=False, extra_compute_s=1.4e-3)
+    assert w.to_node(_rpdo(1), 1) is False
+    assert w.to_node(_rpdo(2), 2) is False
+    read_end = _sync_s() + (tpdo_bits(0x181) + tpdo_bits(0x182)) / BITRATE
+    rpdos_s = (wire_bits(0x201, bytes(4), False) + wire_bits(0x202, bytes(4), False)) / BITRATE
+    assert w._late_busy == pytest.approx(read_end + 1.5e-3 + rpdos_s)  # one after the other
+    next_tpdo = _tpdo(1)
+    in_cycle, _ = w.burst(PERIOD, [next_tpdo], missing=False)
+    assert in_cycle == [next_tpdo]
+    assert w._busy == pytest.approx(PERIOD + _sync_s() + tpdo_s)
+    assert [m.arbitration_id for m in w.due()] == [0x201, 0x202]
+    # compute ending 10 µs before SYNC 1: the RPDO starts before it and holds the wire
+    w = _wire()
+    read_end = _sync_s() + tpdo_s
+    w.burst(0.0, [_tpdo(1)], missing=False, extra_compute_s=PERIOD - read_end - 100e-6 - 10e-6)
+    assert w.to_node(_rpdo(1), 1) is False  # arrives after SYNC 1: governs one SYNC later
+    w.burst(PERIOD, [_tpdo(1)], missing=False)
+    assert w._busy == pytest.approx(PERIOD - 10e-6 + rpdo_s + _sync_s() + tpdo_s)
+
+
+def test_a_missing_tpdo_makes_the_master_wait_to_its_deadline() -> None:
+    """With a TPDO known lost the master computes from its deadline: an RPDO that would have
+    been in time is one SYNC late once compute_us no longer fits after the deadline."""
+    compute_us = 0.5 * PERIOD * 1e6
+    for missing, heard_now in ((False, True), (True, False)):
+        w = _wire(compute_us=compute_us)
+        w.burst(0.0, [_tpdo(1)], missing=missing)
+        assert w.to_node(_rpdo(1), 1) is heard_now
+
+
+def test_a_frame_delayed_past_the_period_does_not_hold_the_next_sync() -> None:
+    """A TPDO delayed by 1.2 periods arrives in the next cycle, after that cycle's undelayed
+    frame, which is as early as without it (the SYNC is not held)."""
+    w = _wire({(1, 0x181): 1.2e-3})
+    w.burst(0.0, [_tpdo(1, 1)], missing=False)
+    in_cycle, late = w.burst(PERIOD, [_tpdo(2)], missing=False)
+    assert [m.arbitration_id for m in in_cycle] == [0x182, 0x181]
+    assert late == []
+    assert w._busy == pytest.approx(PERIOD + _sync_s() + wire_bits(0x182, bytes(8), False) / 1e6)
+
+
+def test_babble_starves_the_higher_identifiers_only() -> None:
+    """A node babbling identifier 0x001 faster than the wire carries it: the TPDOs (0x181, ...)
+    never win the wire; babbling 0x700 (above them) at the same rate, they come as without it;
+    babbling 0x001 at a rate the wire carries, they come later than without it but in time."""
+    frames = [_tpdo(1), _tpdo(2)]
+    quiet = _wire()
+    base, _ = quiet.burst(0.0, list(frames), missing=False)
+    flood = _wire()
+    flood.babble = [(0x001, 20_000.0)]
+    in_cycle, late = flood.burst(0.0, list(frames), missing=False)
+    assert (in_cycle, late) == ([], [])
+    assert flood.starved == 2
+    assert flood.babbled > 0
+    above = _wire()
+    above.babble = [(0x700, 20_000.0)]
+    assert above.burst(0.0, list(frames), missing=False)[0] == base
+    slow = _wire()
+    slow.babble = [(0x001, 2_000.0)]
+    in_cycle, _ = slow.burst(0.0, list(frames), missing=False)
+    assert in_cycle == frames
+    assert slow._busy > quiet._busy
+
+
+@pytest.mark.parametrize("kind", ["delay", "babble", "overrun"])
+def test_a_wire_model_fault_is_refused_in_realtime(kind: str) -> None:
+    """``delay``, ``babble`` and ``overrun`` act on the lockstep wire model: a realtime emulator
+    refuses them by name rather than run without them (``hil run`` and ``hil check`` refuse
+    them before, :func:`hil.core.faults.check_mode`)."""
+    import dataclasses
+    from pathlib import Path
+
+    from hil.core.config import load_scenario
+    from hil.core.errors import ConfigError
+    from hil.core.faults import parse_faults
+    from hil.processes.emulator import Emulator
+
+    repo = Path(__file__).resolve().parents[3]
+    variant = load_scenario(repo / "scenarios" / "motor_step.toml").variants[0]
+    own: dict[str, dict[str, Any]] = {
+        "delay": {"node": 1, "delay_us": 100},
+        "babble": {"node": 1, "can_id": 1, "rate_hz": 1e4},
+        "overrun": {"extra_us": 300.0},
+    }
+    keys = own[kind]
+    faults, problems = parse_faults([{"kind": kind, "at_s": 0.0, **keys}], "p.toml", "motor_step")
+    assert problems == []
+    with can.Bus(interface="virtual", channel="wire-refused") as bus:
+        lockstep = Emulator(dataclasses.replace(variant, faults=faults), bus, "lockstep")
+        assert lockstep.faults is not None
+        with pytest.raises(ConfigError, match=rf"faults\[0\]\.kind: '{kind}' acts on the lockstep"):
+            Emulator(dataclasses.replace(variant, faults=faults), bus, "realtime")
