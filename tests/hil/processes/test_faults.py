@@ -268,7 +268,8 @@ def _ramp_run(
     emu_start: Any, bus_spec: BusSpec, n: int, *args: str
 ) -> tuple[list[str], EmulatorProcess]:
     """``n`` cycles of the torque ramp: each SYNC, its burst, then the cycle's RPDO; node 1's
-    TPDO of each cycle and the emulator's truth."""
+    TPDO of each cycle and the emulator's truth. A last SYNC closes the run, so that the emulator
+    has read the last RPDO before it is stopped (the bus hands frames over in order)."""
     emu = emu_start(MOTOR_STEP, bus_spec, "lockstep", *args)
     wire = Wire(bus_spec)
     tpdos = []
@@ -278,6 +279,8 @@ def _ramp_run(
             (tpdo,) = [f for f in wire.exchange("080#", quiet=0.05) if f.startswith(TPDO1)]
             tpdos.append(tpdo)
             wire.send(_torque_ramp(k))
+        closing = wire.exchange("080#", quiet=0.05)
+        assert any(f.startswith(TPDO1) for f in closing), closing  # it served that SYNC
     finally:
         wire.close()
     emu.stop()
@@ -310,6 +313,6 @@ def test_an_overrun_past_the_period_makes_each_rpdo_govern_one_sync_later(
     assert np.abs(truth_h["qd"][n - 1, 0]) > 0.0
     (entry,) = json.loads(fault_log_path(emu_o.truth_path).read_text())["faults"]
     assert (entry["kind"], entry["target"]) == ("overrun", "controller")
-    assert entry["observed"]["cycles"] == n - START
+    assert entry["observed"]["cycles"] == n + 1 - START  # with the closing SYNC's
     assert entry["observed"]["late_rpdos"] == n - START  # every RPDO of the window
     assert entry["window"]["started_s"] == START * PERIOD
