@@ -11,10 +11,11 @@ For SYNC ``k`` at simulated time ``T`` (the nodes' clock):
   before) for its wire time (:func:`hil.transport.bus_load.wire_bits` at the bus's bitrate);
 * each frame the nodes send for it (heartbeats and timers due at ``T``, then the answers to the
   SYNC, in the nodes' order) is ready when the SYNC has arrived, plus its injected delay
-  (:meth:`hil.processes.faults.FaultInjector.delay_s`); one sender's frames are never reordered
-  (a frame is never ready before the sender's previous one, across cycles too); the wire carries
-  them one after the other in the order they are ready (ties: in the order sent), each arriving
-  at the end of its wire time;
+  (:meth:`hil.processes.faults.FaultInjector.delay_s`; a frame is never ready before its
+  sender's previous one, across cycles too); whenever the wire is free, the frame with the lowest
+  identifier among those ready wins the arbitration (ISO 11898-1; ties: in the order sent; a
+  drive's stack sends its pending frames by priority, as CANopenNode does), each arriving at the
+  end of its wire time: the TPDOs before the heartbeats due at the same SYNC;
 * a frame that arrives by the master's TPDO deadline ``T + LOCKSTEP_TPDO_DEADLINE·period`` (the
   realtime master's default, 0.6 of the period) is in the cycle; one that arrives after it and by
   the next SYNC follows the end-of-cycle frame (late: missing from the cycle, as a realtime master
@@ -43,8 +44,8 @@ SYNC that never wins it loses the cycle's answers (the nodes, which served it, a
 The babble is on the wire model only (its frames do not reach the master's process).
 
 Approximations: the master's own heartbeat, a frame delayed past the next SYNC and an RPDO
-computed after it are not in the arbitration; arbitration among frames ready at once follows the
-order sent, not the identifiers.
+computed after it are not in the arbitration; under a babbling node, the frames of the cycle
+among themselves go in the order they are ready, not by identifier.
 """
 
 from __future__ import annotations
@@ -75,6 +76,40 @@ DelayOf = Callable[[int, int, bool], float]
 
 def _is_tpdo(msg: can.Message) -> bool:
     return not msg.is_extended_id and (msg.arbitration_id >> 7) in _TPDO_FUNCTIONS
+
+
+def _priority(msg: can.Message) -> tuple[int, int, int]:
+    """The frame's arbitration rank (ISO 11898-1; lower wins): the 11 base identifier bits, then
+    a standard data frame before a standard remote frame before an extended frame of the same base
+    (RTR, then SRR and IDE are recessive), then the extended frame's 18 low bits."""
+    can_id = msg.arbitration_id
+    if msg.is_extended_id:
+        return (can_id >> 18, 2, can_id & 0x3FFFF)
+    return (can_id, int(msg.is_remote_frame), 0)
+
+
+def _by_priority(
+    items: list[tuple[float, int, can.Message, float]], busy: float
+) -> tuple[list[tuple[float, int, can.Message]], float]:
+    """Frames ``(ready, seq, frame, wire s)``, in the order they are ready, on a wire free from
+    ``busy`` (s): whenever the wire is free, the frame with the highest priority
+    (:func:`_priority`) among those ready wins it (ties: in the order sent); a frame that is ready
+    while the wire carries another waits (CAN does not preempt). Returns the frames' arrivals
+    (the end of their wire time) and when the wire is free again."""
+    out: list[tuple[float, int, can.Message]] = []
+    ready_now: list[tuple[tuple[int, int, int], int, can.Message, float]] = []
+    i, n = 0, len(items)
+    while i < n or ready_now:
+        if not ready_now and items[i][0] > busy:
+            busy = items[i][0]  # the wire idles until the next frame is ready
+        while i < n and items[i][0] <= busy:
+            _, seq, msg, wire_s = items[i]
+            heapq.heappush(ready_now, (_priority(msg), seq, msg, wire_s))
+            i += 1
+        _, seq, msg, wire_s = heapq.heappop(ready_now)
+        busy += wire_s
+        out.append((busy, seq, msg))
+    return out, busy
 
 
 class LockstepWire:
@@ -182,6 +217,7 @@ class LockstepWire:
         arrivals = list(self._pending)
         self._pending = []
         contending: list[tuple[float, int, can.Message | None, float, int]] = []
+        on_wire: list[tuple[float, int, can.Message, float]] = []
         if flooding and start >= next_sync:  # the SYNC never won the wire: nothing answers it
             self.starved += len(timed)
             self._starved_tpdo |= any(_is_tpdo(m) for _, _, m in timed)
@@ -196,10 +232,12 @@ class LockstepWire:
             if flooding:
                 contending.append((ready, seq, msg, wire_s, msg.arbitration_id))
                 continue
-            busy = max(ready, busy) + wire_s
-            arrivals.append((busy, seq, msg))
+            on_wire.append((ready, seq, msg, wire_s))
         if flooding:
             done, busy = self._arbitrate(contending, busy, babble, next_sync)
+            arrivals += done
+        elif on_wire:
+            done, busy = _by_priority(on_wire, busy)
             arrivals += done
         self._babble_left = babble
         self._busy = busy

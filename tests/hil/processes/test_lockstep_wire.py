@@ -1,5 +1,6 @@
 """The lockstep wire model (:mod:`hil.processes.lockstep_wire`) on its own: arrivals from the bus
-timing model, the TPDO deadline, the cycle a delayed frame counts in, one sender never reordered,
+timing model, arbitration by identifier, the TPDO deadline, the cycle a delayed frame counts in,
+one sender's frames never ready before its previous ones,
 and the SYNC from which an RPDO governs as its delay or the master's compute overrun grows (the
 staircases)."""
 
@@ -51,6 +52,43 @@ def test_no_delay_every_frame_is_in_the_cycle_in_the_order_sent() -> None:
     in_cycle, late = _wire().burst(0.0, frames, missing=False)
     assert in_cycle == frames
     assert late == []
+
+
+def _heartbeat(node: int) -> can.Message:
+    return can.Message(arbitration_id=0x700 + node, data=bytes([5]), is_extended_id=False)
+
+
+def test_frames_ready_at_once_win_the_wire_by_identifier() -> None:
+    """Heartbeats sent before the TPDOs (as the nodes send the frames due at a SYNC, then their
+    answers) go after them: the lowest identifier wins whenever the wire is free; an extended
+    frame goes after the standard frames of its base identifier."""
+    hb1, hb2 = _heartbeat(1), _heartbeat(2)
+    t1, t2, t2b = _tpdo(1), _tpdo(2), can.Message(arbitration_id=0x281, data=bytes(8), is_extended_id=False)
+    ext = can.Message(arbitration_id=(0x182 << 18) | 5, data=bytes(1), is_extended_id=True)
+    in_cycle, late = _wire().burst(0.0, [hb1, hb2, ext, t2b, t2, t1], missing=False)
+    assert in_cycle + late == [t1, t2, ext, t2b, hb1, hb2]
+
+
+def test_a_tpdo_behind_a_queue_of_lower_priority_frames_still_makes_the_deadline() -> None:
+    """Five 8-byte frames of identifiers 0x701-0x705 sent first fill more than the deadline;
+    the TPDO sent after them wins the wire at once and is in the cycle; the frames that no longer
+    fit before the deadline come late, and the master does not wait for them."""
+    queue = [
+        can.Message(arbitration_id=0x700 + n, data=bytes(8), is_extended_id=False) for n in range(1, 6)
+    ]
+    tpdo = _tpdo(1)
+    assert _slack_s([*queue, tpdo]) < 0  # in the order sent, the TPDO would be late
+    in_cycle, late = _wire().burst(0.0, [*queue, tpdo], missing=False)
+    assert in_cycle[0] is tpdo
+    assert late and all(m in queue for m in late)
+    assert len(in_cycle) + len(late) == 6
+
+
+def test_a_frame_ready_while_the_wire_is_busy_waits_for_it() -> None:
+    """CAN does not preempt: a TPDO ready 10 µs after a heartbeat took the wire goes after it."""
+    hb, tpdo = _heartbeat(2), _tpdo(1)
+    in_cycle, _ = _wire({(1, 0x181): 10e-6}).burst(0.0, [hb, tpdo], missing=False)
+    assert in_cycle == [hb, tpdo]
 
 
 @pytest.mark.parametrize("margin_us", [-5.0, 5.0])
