@@ -27,6 +27,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+# isort: off
+import hil  # noqa: F401  (first: it pins the BLAS kernel before numpy loads, hil/__init__.py)
+
+# isort: on
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
