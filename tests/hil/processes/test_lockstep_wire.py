@@ -63,7 +63,11 @@ def test_frames_ready_at_once_win_the_wire_by_identifier() -> None:
     answers) go after them: the lowest identifier wins whenever the wire is free; an extended
     frame goes after the standard frames of its base identifier."""
     hb1, hb2 = _heartbeat(1), _heartbeat(2)
-    t1, t2, t2b = _tpdo(1), _tpdo(2), can.Message(arbitration_id=0x281, data=bytes(8), is_extended_id=False)
+    t1, t2, t2b = (
+        _tpdo(1),
+        _tpdo(2),
+        can.Message(arbitration_id=0x281, data=bytes(8), is_extended_id=False),
+    )
     ext = can.Message(arbitration_id=(0x182 << 18) | 5, data=bytes(1), is_extended_id=True)
     in_cycle, late = _wire().burst(0.0, [hb1, hb2, ext, t2b, t2, t1], missing=False)
     assert in_cycle + late == [t1, t2, ext, t2b, hb1, hb2]
@@ -74,13 +78,15 @@ def test_a_tpdo_behind_a_queue_of_lower_priority_frames_still_makes_the_deadline
     the TPDO sent after them wins the wire at once and is in the cycle; the frames that no longer
     fit before the deadline come late, and the master does not wait for them."""
     queue = [
-        can.Message(arbitration_id=0x700 + n, data=bytes(8), is_extended_id=False) for n in range(1, 6)
+        can.Message(arbitration_id=0x700 + n, data=bytes(8), is_extended_id=False)
+        for n in range(1, 6)
     ]
     tpdo = _tpdo(1)
     assert _slack_s([*queue, tpdo]) < 0  # in the order sent, the TPDO would be late
     in_cycle, late = _wire().burst(0.0, [*queue, tpdo], missing=False)
     assert in_cycle[0] is tpdo
-    assert late and all(m in queue for m in late)
+    assert late
+    assert all(m in queue for m in late)
     assert len(in_cycle) + len(late) == 6
 
 
