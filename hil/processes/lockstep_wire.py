@@ -35,8 +35,8 @@ For SYNC ``k`` at simulated time ``T`` (the nodes' clock):
   cycle's output late, it does not queue one cycle's compute behind the one before.
 
 With no fault and a cycle that fits its deadline (every shipped scenario at 1 Mbit/s), every frame
-is on time and in the order sent: the frames are those of a model-free lockstep run, plus the
-end-of-cycle frame. A babbling node (``babble``, :attr:`LockstepWire.babble`) sends a frame of
+is on time: the frames are those of a model-free lockstep run, in the order of their identifiers,
+plus the end-of-cycle frame. A babbling node (``babble``, :attr:`LockstepWire.babble`) sends a frame of
 its identifier every ``1/rate_hz`` from the SYNC's time: whenever the wire is free, a babble frame
 that is ready wins over any frame (the SYNC and the RPDOs included) with a higher identifier; a
 frame that has not won the wire by the next SYNC is lost (the next cycle's overwrites it), and a
