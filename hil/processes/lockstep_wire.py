@@ -36,12 +36,12 @@ For SYNC ``k`` at simulated time ``T`` (the nodes' clock):
 
 With no fault and a cycle that fits its deadline (every shipped scenario at 1 Mbit/s), every frame
 is on time: the frames are those of a model-free lockstep run, in the order of their identifiers,
-plus the end-of-cycle frame. A babbling node (``babble``, :attr:`LockstepWire.babble`) sends a frame of
-its identifier every ``1/rate_hz`` from the SYNC's time: whenever the wire is free, a babble frame
-that is ready wins over any frame (the SYNC and the RPDOs included) with a higher identifier; a
-frame that has not won the wire by the next SYNC is lost (the next cycle's overwrites it), and a
-SYNC that never wins it loses the cycle's answers (the nodes, which served it, are not undone).
-The babble is on the wire model only (its frames do not reach the master's process).
+plus the end-of-cycle frame. A babbling node (``babble``, :attr:`LockstepWire.babble`) sends a frame
+of its identifier every ``1/rate_hz`` from the SYNC's time: whenever the wire is free, a babble
+frame that is ready wins over any frame (the SYNC and the RPDOs included) with a higher identifier;
+a frame that has not won the wire by the next SYNC is lost (the next cycle's overwrites it), and a
+SYNC that never wins it loses the cycle's answers (the nodes, which served it, are not undone). The
+babble is on the wire model only (its frames do not reach the master's process).
 
 Approximations: the master's own heartbeat, a frame delayed past the next SYNC and an RPDO
 computed after it are not in the arbitration; under a babbling node, the frames of the cycle
