@@ -108,7 +108,7 @@ from hil.processes.clock import (
 from hil.processes.drive_check import Row, compare, expected_nodes, mismatches, refusal
 from hil.results.references import LawReference
 from hil.results.rundir import RowsWriter, reference_path, rows_path, write_json_atomic
-from hil.transport.bus import LOCKSTEP_POLL_US, recv_polling
+from hil.transport.bus import LOCKSTEP_POLL_US, recv_polling, send_burst
 from hil.transport.end_of_cycle import is_end_of_cycle, late_count
 from plant_emulator.build import build_plant
 from plant_emulator.mechanisms.base import FloatArray
@@ -907,9 +907,23 @@ class ControllerProcess:
 
     def _send_rpdos_each(self, controlwords: list[int], permille: list[int]) -> None:
         """Every drive's RPDOs: its own controlword and its target torque (per mille)."""
+        self._send_frames(
+            [
+                c.encode_rpdo(Setpoint(controlword=cw, target_torque=pm))
+                for c, cw, pm in zip(self.drives, controlwords, permille, strict=True)
+            ]
+        )
+
+    def _send_frames(self, frames: list[can.Message]) -> None:
+        """The frames the master has ready at once: in lockstep as one burst (one datagram on
+        loopback, :func:`hil.transport.bus.send_burst`); in realtime one by one, so that what
+        realtime measures is the transport's per frame, as a master's on a real bus."""
+        if self.mode == "lockstep":
+            send_burst(self.bus, frames)
+            return
         send = self.bus.send
-        for c, cw, pm in zip(self.drives, controlwords, permille, strict=True):
-            send(c.encode_rpdo(Setpoint(controlword=cw, target_torque=pm)))
+        for msg in frames:
+            send(msg)
 
     def _record(self, s: _LoopState, k: int, out: CycleOutput, t_rpdo: float) -> None:
         """Append cycle ``k`` to the records."""
@@ -942,15 +956,19 @@ class ControllerProcess:
     # -- the pieces the loop and the safe stop share ------------------------------------------
     def _send_sync(self, heartbeat: bool) -> None:
         """SYNC, then the master's heartbeat where ``heartbeat``."""
-        self.bus.send(SYNC)
         if heartbeat:
-            self.bus.send(self._heartbeat)
+            self._send_frames([SYNC, self._heartbeat])
+        else:
+            self.bus.send(SYNC)
 
     def _send_rpdos(self, controlword: int, permille: list[int]) -> None:
         """Every drive's RPDOs: ``controlword`` and its target torque (per mille of 0x6076)."""
-        send = self.bus.send
-        for c, pm in zip(self.drives, permille, strict=True):
-            send(c.encode_rpdo(Setpoint(controlword=controlword, target_torque=pm)))
+        self._send_frames(
+            [
+                c.encode_rpdo(Setpoint(controlword=controlword, target_torque=pm))
+                for c, pm in zip(self.drives, permille, strict=True)
+            ]
+        )
 
     def _write_progress(self) -> None:
         """``cycles_done cycles_planned`` into the progress file (for the supervisor's bar)."""

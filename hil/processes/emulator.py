@@ -101,7 +101,7 @@ from hil.processes.faults import FaultInjector, frame_class
 from hil.processes.lockstep_wire import LockstepWire
 from hil.results.fault_log import write_fault_log
 from hil.results.rundir import RowsWriter, rows_path
-from hil.transport.bus import LOCKSTEP_POLL_US, recv_polling
+from hil.transport.bus import LOCKSTEP_POLL_US, recv_polling, send_burst
 from hil.transport.bus_load import CycleLoad, cycle_loads
 from hil.transport.end_of_cycle import end_of_cycle
 from plant_emulator.build import build_plant, initial_state
@@ -443,11 +443,9 @@ class Emulator:
         )
         if faults is not None and self._wire.babbled != babbled:
             faults.babbled(self._wire.babbled - babbled)
-        for m in in_cycle:
-            send(m)
-        send(end_of_cycle(len(late)))
-        for m in late:
-            send(m)
+        # the burst in one datagram on loopback (lockstep only: realtime's frames go one by
+        # one, as a drive's would, so that what realtime measures is the transport's per frame)
+        send_burst(self.bus, [*in_cycle, end_of_cycle(len(late)), *late])
         for m in self._wire.due():
             for node in self.nodes:
                 node.handle(m)

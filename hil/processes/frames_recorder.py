@@ -13,9 +13,10 @@ processes of a host). Should the wall clock be stepped during a run, the two sam
 ``clock_stepped`` says so.
 
 Nothing kept silently. The sidecar is rewritten about once a second and at the end; it counts the
-frames written and what could not be kept: ``kernel_drops`` (frames the kernel dropped on the
+frames written and what could not be kept: ``kernel_drops`` (what the kernel dropped on the
 recorder's socket because its receive buffer was full: ``SO_MEMINFO``, on loopback and SocketCAN
-alike) and, on loopback, ``sequence_gaps`` (frames of a sender that never reached the recorder).
+alike; on loopback it counts datagrams, and a burst is one) and, on loopback, ``sequence_gaps``
+(frames of a sender that never reached the recorder, a burst's each).
 The same summary goes into the log itself at the end (an ASC event line that readers skip, a
 BLF global marker).
 

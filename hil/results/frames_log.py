@@ -50,7 +50,8 @@ class RecorderSummary:
     frames : int
         Frames written to the log.
     kernel_drops : int or None
-        Frames the kernel dropped on the recorder's socket (None where the kernel does not say).
+        Frames the kernel dropped on the recorder's socket (None where the kernel does not say;
+        on loopback datagrams, a burst of frames being one: ``sequence_gaps`` counts its frames).
     sequence_gaps : int or None
         Loopback only: frames that senders sent and the recorder never got.
     wall_start, monotonic_start : float

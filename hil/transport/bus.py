@@ -52,6 +52,7 @@ __all__ = [
     "local_frames_are_rx",
     "open_bus",
     "run_bus_spec",
+    "send_burst",
     "socketcan_interfaces",
     "socketcan_support",
 ]
@@ -396,3 +397,17 @@ def recv_polling(bus: can.BusABC, timeout: float | None, poll_s: float) -> can.M
         if timeout is not None:
             timeout = max(0.0, timeout - (now - start))
     return bus.recv(timeout=timeout)
+
+
+def send_burst(bus: can.BusABC, msgs: list[can.Message]) -> None:
+    """Send ``msgs``, in order, as the frames a sender has ready at once: in one datagram where
+    the bus can (the loopback transport's :meth:`~hil.transport.loopback.LoopbackBus.send_many`:
+    one send and one wake-up of each receiver for the lot), else one ``send`` each (SocketCAN
+    and adapters: every frame is its own on the wire anyway). The receivers see the same frames
+    in the same order either way."""
+    send_many = getattr(bus, "send_many", None)
+    if send_many is not None:
+        send_many(msgs)
+        return
+    for msg in msgs:
+        bus.send(msg)

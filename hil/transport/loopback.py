@@ -29,11 +29,27 @@ object drops its own frames unless ``receive_own_messages`` (the sender id, rand
 and frames a receiver missed show up as gaps in a sender's sequence numbers.
 
 flags: bit 0 29-bit identifier, 1 remote frame, 2 error frame, 3 CAN FD, 4 bit-rate switch,
-5 error state indicator. python-can's ``pack_message`` / ``unpack_message`` (msgpack of the
-Message's fields) cost 1.3 µs and 2.6 µs per frame against 0.3 µs and 1.3 µs for this layout
-(timeit, python-can 4.6); a lockstep cycle of the gymnast moves 8 frames through three processes,
-and unpacking was the largest item (28 %) of the recorder's time (py-spy). The Message is still
-python-can's, built with ``check=True``.
+5 error state indicator.
+
+python-can's ``pack_message`` / ``unpack_message`` (msgpack of the Message's fields) cost 1.3 µs and
+2.6 µs per frame against 0.3 µs and 1.3 µs for this layout (timeit, python-can 4.6); a lockstep
+cycle of the gymnast moves 8 frames through three processes, and unpacking was the largest item
+(28 %) of the recorder's time (py-spy). The Message is still python-can's, built with
+``check=True``.
+
+A burst (:meth:`LoopbackBus.send_many`: the frames a sender has ready at once, such as a lockstep
+emulator's answers to a SYNC) goes as one datagram of up to ``MAX_BURST`` frames::
+
+    magic "HIL\\x03" (4) | channel tag (4) | sender id (8) | sequence number of its first frame (4)
+    then per frame: CAN-ID (4) | flags (1) | DLC (1) | data length (1) | data
+
+Every frame of it has its own sequence number (the first's, plus its place), and the receivers
+see single frames, in order, each with the datagram's receive timestamp (the frames were handed
+to the kernel at once). A datagram costs a send and a wake-up of every receiver, whatever it
+carries (MEASURED). What a receiver
+has read of a burst and not yet handed out is queued in the bus object, so the socket's
+``fileno()`` is not readable for it: read with ``recv`` (python-can's threaded ``Notifier`` does),
+not by waiting for the file descriptor alone.
 
 SocketCAN semantics kept: a bus object does not receive its own frames unless
 ``receive_own_messages=True`` (then with ``is_rx=False``); other bus objects, in this process or
@@ -46,6 +62,7 @@ holds more than a second of a saturated 1 Mbit/s bus; the kernel's drop counter 
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import errno
 import hashlib
@@ -87,10 +104,14 @@ _GROUP_PREFIX = (239, 255)
 _PORT_BASE = 30000
 _PORT_COUNT = 2768
 _MAGIC = b"HIL\x02"
+_MAGIC_BURST = b"HIL\x03"
 _HEADER = struct.Struct("!4s4s8sI")
 _FRAME = struct.Struct("!IBB")  # CAN-ID, flags, DLC; the data follow
+_BURST_FRAME = struct.Struct("!IBBB")  # CAN-ID, flags, DLC, data length; the data follow
+#: the most frames in one burst datagram (a longer burst goes in several)
+MAX_BURST = 64
 _EXTENDED, _REMOTE, _ERROR, _FD, _BRS, _ESI = 1, 2, 4, 8, 16, 32
-_MAX_DATAGRAM = 2048
+_MAX_DATAGRAM = _HEADER.size + MAX_BURST * (_BURST_FRAME.size + 64)
 
 # Linux socket options the socket module does not name.
 _SO_TIMESTAMPNS = 35
@@ -300,6 +321,8 @@ class LoopbackBus(can.BusABC):
         self._fd = bool(fd)
         self._can_protocol = can.CanProtocol.CAN_FD if self._fd else can.CanProtocol.CAN_20
         self._last_seq: dict[bytes, int] = {}
+        #: frames of a burst read and not handed out yet
+        self._queued: collections.deque[can.Message] = collections.deque()
         self._sent = 0
         self._received = 0
         self._own_dropped = 0
@@ -331,24 +354,8 @@ class LoopbackBus(can.BusABC):
         can.CanTimeoutError
             The socket's send buffer stayed full for ``timeout`` s.
         """
-        if msg.is_fd and not self._fd:
-            raise can.CanOperationError(
-                f"{self.channel_info}: CAN FD frame on a bus opened fd=False"
-            )
-        try:
-            # python-can's own validation of a Message (what Message(check=True) runs)
-            msg._check()
-        except ValueError as err:
-            raise can.CanOperationError(f"{self.channel_info}: invalid frame: {err}") from err
+        flags = self._checked_flags(msg)
         seq = next(self._sequence) & 0xFFFFFFFF
-        flags = (
-            (_EXTENDED if msg.is_extended_id else 0)
-            | (_REMOTE if msg.is_remote_frame else 0)
-            | (_ERROR if msg.is_error_frame else 0)
-            | (_FD if msg.is_fd else 0)
-            | (_BRS if msg.bitrate_switch else 0)
-            | (_ESI if msg.error_state_indicator else 0)
-        )
         try:
             packet = b"".join(
                 (
@@ -359,11 +366,71 @@ class LoopbackBus(can.BusABC):
             )
         except (struct.error, TypeError) as err:  # what Message._check lets through
             raise can.CanOperationError(f"{self.channel_info}: invalid frame: {err}") from err
+        self._send_datagram(packet, timeout)
+        self._sent += 1
+
+    def send_many(self, msgs: list[can.Message], timeout: float | None = None) -> None:
+        """Send ``msgs``, in order, as one burst datagram (up to ``MAX_BURST`` frames each; see
+        the module docstring): what the receivers get is what ``send`` of each would give them,
+        for one send and one wake-up. Every frame is checked before any is sent.
+
+        Raises
+        ------
+        can.CanOperationError
+            A frame is invalid (the message names its place), or the socket failed.
+        can.CanTimeoutError
+            The socket's send buffer stayed full for ``timeout`` s.
+        """
+        records: list[bytes] = []
+        for i, msg in enumerate(msgs):
+            try:
+                flags = self._checked_flags(msg)
+                data = bytes(msg.data or b"")
+                records.append(_BURST_FRAME.pack(msg.arbitration_id, flags, msg.dlc, len(data)))
+                records.append(data)
+            except (struct.error, TypeError) as err:
+                raise can.CanOperationError(
+                    f"{self.channel_info}: invalid frame {i} of the burst: {err}"
+                ) from err
+            except can.CanOperationError as err:
+                raise can.CanOperationError(f"{err} (frame {i} of the burst)") from err
+        for first in range(0, len(msgs), MAX_BURST):
+            count = min(MAX_BURST, len(msgs) - first)
+            seq = next(self._sequence) & 0xFFFFFFFF
+            for _ in range(count - 1):  # the burst's frames take the numbers after its first
+                next(self._sequence)
+            head = _HEADER.pack(_MAGIC_BURST, self._tag, self._sender_id, seq)
+            self._send_datagram(
+                b"".join((head, *records[2 * first : 2 * (first + count)])), timeout
+            )
+            self._sent += count
+
+    def _checked_flags(self, msg: can.Message) -> int:
+        """``msg``'s flags byte, after python-can's checks of it (and FD on this bus)."""
+        if msg.is_fd and not self._fd:
+            raise can.CanOperationError(
+                f"{self.channel_info}: CAN FD frame on a bus opened fd=False"
+            )
+        try:
+            # python-can's own validation of a Message (what Message(check=True) runs)
+            msg._check()
+        except ValueError as err:
+            raise can.CanOperationError(f"{self.channel_info}: invalid frame: {err}") from err
+        return (
+            (_EXTENDED if msg.is_extended_id else 0)
+            | (_REMOTE if msg.is_remote_frame else 0)
+            | (_ERROR if msg.is_error_frame else 0)
+            | (_FD if msg.is_fd else 0)
+            | (_BRS if msg.bitrate_switch else 0)
+            | (_ESI if msg.error_state_indicator else 0)
+        )
+
+    def _send_datagram(self, packet: bytes, timeout: float | None) -> None:
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             try:
                 self._socket.sendto(packet, self._destination)
-                break
+                return
             except BlockingIOError:
                 remaining = None if deadline is None else deadline - time.monotonic()
                 if remaining is not None and remaining <= 0:
@@ -371,11 +438,14 @@ class LoopbackBus(can.BusABC):
                 select.select([], [self._socket], [], remaining)
             except OSError as err:
                 raise can.CanOperationError(f"{self.channel_info}: send failed: {err}") from err
-        self._sent += 1
 
     # -- receiving ----------------------------------------------------------------------------
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        queued = self._queued
+        if queued:  # the rest of a burst already read
+            self._received += 1
+            return queued.popleft(), False
         sock = self._socket
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
@@ -399,29 +469,32 @@ class LoopbackBus(can.BusABC):
                 self._received += 1
                 return msg, False
 
+    def _sequence_of(self, sender: bytes, seq: int) -> None:
+        """Account frame ``seq`` of another sender: a gap, or a frame that came out of order."""
+        last = self._last_seq.get(sender)
+        if last is not None:
+            step = (seq - last) & 0xFFFFFFFF
+            if step == 0 or step >= 0x80000000:
+                self._reordered += 1
+                seq = last
+            else:
+                self._gaps += step - 1
+        self._last_seq[sender] = seq
+
     def _decode(self, data: bytes, ancillary: list[tuple[int, int, bytes]]) -> can.Message | None:
+        """The datagram's (first) frame; a burst's others go to the queue."""
         if len(data) < _HEADER.size + _FRAME.size:
             self._foreign += 1
             return None
         magic, tag, sender, seq = _HEADER.unpack_from(data)
-        if magic != _MAGIC or tag != self._tag:
+        burst = magic == _MAGIC_BURST
+        if (magic != _MAGIC and not burst) or tag != self._tag:
             self._foreign += 1
             return None
         own = sender == self._sender_id
-        if own:
-            if not self._receive_own:
-                self._own_dropped += 1
-                return None
-        else:
-            last = self._last_seq.get(sender)
-            if last is not None:
-                step = (seq - last) & 0xFFFFFFFF
-                if step == 0 or step >= 0x80000000:
-                    self._reordered += 1
-                    seq = last
-                else:
-                    self._gaps += step - 1
-            self._last_seq[sender] = seq
+        if own and not self._receive_own:
+            self._own_dropped += self._burst_length(data) if burst else 1
+            return None
         timestamp = None
         for level, kind, payload in ancillary:
             if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS:
@@ -431,7 +504,48 @@ class LoopbackBus(can.BusABC):
                 self._inband_drops = struct.unpack_from("I", payload)[0]
         if timestamp is None:
             timestamp = time.time()
-        can_id, flags, dlc = _FRAME.unpack_from(data, _HEADER.size)
+        if not burst:
+            if not own:
+                self._sequence_of(sender, seq)
+            can_id, flags, dlc = _FRAME.unpack_from(data, _HEADER.size)
+            return self._message(
+                timestamp, can_id, flags, dlc, data[_HEADER.size + _FRAME.size :], own
+            )
+        out: list[can.Message] = []
+        at, end = _HEADER.size, len(data)
+        while at < end:
+            if at + _BURST_FRAME.size > end:
+                self._foreign += 1  # cut short: not one of this channel's
+                break
+            can_id, flags, dlc, length = _BURST_FRAME.unpack_from(data, at)
+            at += _BURST_FRAME.size
+            if at + length > end:
+                self._foreign += 1
+                break
+            if not own:
+                self._sequence_of(sender, seq)
+            seq = (seq + 1) & 0xFFFFFFFF
+            msg = self._message(timestamp, can_id, flags, dlc, data[at : at + length], own)
+            at += length
+            if msg is not None:
+                out.append(msg)
+        if not out:
+            return None
+        self._queued.extend(out[1:])
+        return out[0]
+
+    @staticmethod
+    def _burst_length(data: bytes) -> int:
+        """How many frames a burst datagram carries."""
+        n, at = 0, _HEADER.size
+        while at + _BURST_FRAME.size <= len(data):
+            at += _BURST_FRAME.size + data[at + _BURST_FRAME.size - 1]
+            n += 1
+        return n
+
+    def _message(
+        self, timestamp: float, can_id: int, flags: int, dlc: int, data: bytes, own: bool
+    ) -> can.Message | None:
         try:
             msg = can.Message(
                 timestamp=timestamp,
@@ -443,7 +557,7 @@ class LoopbackBus(can.BusABC):
                 bitrate_switch=bool(flags & _BRS),
                 error_state_indicator=bool(flags & _ESI),
                 dlc=dlc,
-                data=data[_HEADER.size + _FRAME.size :],
+                data=data,
                 is_rx=not own,
                 check=True,
             )

@@ -16,6 +16,7 @@ import pytest
 from hil.transport.bus import BusSpec, open_bus, run_bus_spec
 from hil.transport.loopback import (
     DEFAULT_CHANNEL,
+    MAX_BURST,
     LoopbackBus,
     channel_address,
     open_loopback_socket,
@@ -98,8 +99,9 @@ def test_fd_disabled_bus_refuses_and_ignores_fd() -> None:
         assert got.arbitration_id == 2
 
 
-def test_every_frame_field_survives_the_wire() -> None:
-    frames = [
+def _every_kind() -> list[can.Message]:
+    """One frame of each kind the transport carries."""
+    return [
         std(0x7FF, bytes(range(8))),
         can.Message(arbitration_id=0x1FFFFFFF, is_extended_id=True, data=b""),
         can.Message(arbitration_id=0x123, is_extended_id=False, is_remote_frame=True, dlc=6),
@@ -114,10 +116,16 @@ def test_every_frame_field_survives_the_wire() -> None:
         can.Message(arbitration_id=0x42, is_extended_id=False, is_fd=True, data=bytes(12)),
         can.Message(is_error_frame=True, arbitration_id=0x004, data=bytes(8)),
     ]
-    fields = [
-        *("arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "is_fd"),
-        *("bitrate_switch", "error_state_indicator", "dlc"),
-    ]
+
+
+FIELDS = [
+    *("arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "is_fd"),
+    *("bitrate_switch", "error_state_indicator", "dlc"),
+]
+
+
+def test_every_frame_field_survives_the_wire() -> None:
+    frames, fields = _every_kind(), FIELDS
     channel = fresh_channel()
     with LoopbackBus(channel) as tx, LoopbackBus(channel) as rx:
         t0 = time.time()
@@ -227,3 +235,147 @@ def test_python_can_logger_listens_on_loopback(tmp_path: Path) -> None:
     assert [(m.arbitration_id, bytes(m.data)) for m in logged] == [
         (m.arbitration_id, bytes(m.data)) for m in sent
     ]
+
+
+# -- bursts: several frames in one datagram (LoopbackBus.send_many) ----------------------------
+def _datagrams(sock: socket.socket) -> list[bytes]:
+    """What is queued on a raw socket of the channel, datagram by datagram."""
+    out: list[bytes] = []
+    deadline = time.monotonic() + 1.0
+    while time.monotonic() < deadline:
+        try:
+            out.append(sock.recv(65536))
+        except BlockingIOError:
+            if out:
+                time.sleep(0.05)  # anything more would have come by now
+                try:
+                    out.append(sock.recv(65536))
+                except BlockingIOError:
+                    return out
+            else:
+                time.sleep(0.001)
+    return out
+
+
+def test_a_burst_is_one_datagram_and_every_frame_comes_as_sent() -> None:
+    """Every kind of frame in one burst: one datagram on the wire, and the receiver reads the
+    frames one by one, in order, fields intact, with the datagram's kernel receive time."""
+    frames = _every_kind()
+    channel = fresh_channel()
+    raw = open_loopback_socket(channel_address(channel), 1 << 20)
+    try:
+        with LoopbackBus(channel) as tx, LoopbackBus(channel) as rx:
+            t0 = time.time()
+            tx.send_many(frames)
+            assert len(_datagrams(raw)) == 1
+            got = [rx.recv(1.0) for _ in frames]
+            assert rx.recv(0.05) is None
+            assert tx.stats.sent == len(frames)
+            assert rx.stats.received == len(frames)
+            assert rx.stats.sequence_gaps == 0
+    finally:
+        raw.close()
+    for msg, back in zip(frames, got, strict=True):
+        assert back is not None
+        assert [getattr(back, f) for f in FIELDS] == [getattr(msg, f) for f in FIELDS]
+        assert bytes(back.data) == bytes(msg.data)
+        assert back.is_rx
+    stamps = {back.timestamp for back in got if back is not None}
+    assert len(stamps) == 1
+    assert t0 - 1e-3 <= stamps.pop() <= time.time()
+
+
+def test_bursts_and_single_frames_share_one_sequence() -> None:
+    """Single frames and bursts of one sender interleave in order and leave no gap; a longer
+    burst than MAX_BURST goes in several datagrams."""
+    channel = fresh_channel()
+    n = MAX_BURST + 5
+    raw = open_loopback_socket(channel_address(channel), 1 << 20)
+    try:
+        with LoopbackBus(channel) as tx, LoopbackBus(channel) as rx:
+            tx.send(std(0x100))
+            tx.send_many([std(0x200 + i % 0x100, i.to_bytes(2, "big")) for i in range(n)])
+            tx.send(std(0x101))
+            assert len(_datagrams(raw)) == 1 + 2 + 1
+            ids = [m.arbitration_id for m in iter(lambda: rx.recv(0.2), None)]
+            stats = rx.stats
+    finally:
+        raw.close()
+    assert ids == [0x100, *(0x200 + i % 0x100 for i in range(n)), 0x101]
+    assert (stats.sequence_gaps, stats.reordered) == (0, 0)
+
+
+def test_a_lost_burst_counts_every_frame_it_carried_as_a_gap() -> None:
+    """A burst of 5 frames between two single frames never reaches the receiver (it is crafted
+    with the sender's numbers, the burst left out): 5 gaps."""
+    from hil.transport.loopback import _FRAME, _HEADER, _MAGIC
+
+    channel = fresh_channel()
+    sender = os.urandom(8)
+    with LoopbackBus(channel) as rx, LoopbackBus(channel) as tx:
+        for seq in (0, 6):  # 1..5 were the burst's
+            packet = _HEADER.pack(_MAGIC, rx.address.tag, sender, seq) + _FRAME.pack(0x181, 0, 0)
+            tx._socket.sendto(packet, tx._destination)
+        assert rx.recv(1.0) is not None
+        assert rx.recv(1.0) is not None
+        assert rx.stats.sequence_gaps == 5
+
+
+def test_own_bursts_are_dropped_or_echoed_like_single_frames() -> None:
+    channel = fresh_channel()
+    frames = [std(0x181, b"\x01"), std(0x281, b"\x02"), std(0x381, b"\x03")]
+    with LoopbackBus(channel) as quiet, LoopbackBus(channel, receive_own_messages=True) as echo:
+        echo.send_many(frames)
+        mine = [echo.recv(1.0) for _ in frames]
+        assert [m.arbitration_id for m in mine if m is not None] == [0x181, 0x281, 0x381]
+        assert all(m is not None and not m.is_rx for m in mine)
+        heard = [quiet.recv(1.0) for _ in frames]
+        assert all(m is not None and m.is_rx for m in heard)
+        quiet.send_many(frames)
+        assert len([echo.recv(1.0) for _ in frames]) == len(frames)
+        assert quiet.recv(0.05) is None
+        assert quiet.stats.own_dropped == len(frames)
+
+
+def test_a_burst_with_an_invalid_frame_is_refused_whole() -> None:
+    """The third frame of a burst is invalid (11-bit identifier 0x800): the error names it, and
+    nothing of the burst is sent."""
+    channel = fresh_channel()
+    with LoopbackBus(channel) as tx, LoopbackBus(channel) as rx:
+        bad = can.Message(arbitration_id=0x800, is_extended_id=False)
+        with pytest.raises(can.CanOperationError, match="frame 2 of the burst"):
+            tx.send_many([std(0x181), std(0x182), bad, std(0x183)])
+        assert tx.stats.sent == 0
+        assert rx.recv(0.1) is None
+
+
+def test_a_burst_cut_short_keeps_the_frames_before_the_cut() -> None:
+    """A burst datagram whose second frame's data run past its end: the first frame is read,
+    the rest counted foreign."""
+    from hil.transport.loopback import _BURST_FRAME, _HEADER, _MAGIC_BURST
+
+    channel = fresh_channel()
+    with LoopbackBus(channel) as rx, LoopbackBus(channel) as tx:
+        packet = (
+            _HEADER.pack(_MAGIC_BURST, rx.address.tag, os.urandom(8), 0)
+            + _BURST_FRAME.pack(0x181, 0, 2, 2)
+            + b"\x01\x02"
+            + _BURST_FRAME.pack(0x182, 0, 8, 8)
+            + b"\x00\x00"
+        )
+        tx._socket.sendto(packet, tx._destination)
+        got = rx.recv(1.0)
+        assert got is not None
+        assert (got.arbitration_id, bytes(got.data)) == (0x181, b"\x01\x02")
+        assert rx.recv(0.05) is None
+        assert rx.stats.foreign == 1
+
+
+def test_a_burst_reaches_another_process_as_single_frames() -> None:
+    channel = fresh_channel()
+    frames = [std(0x181 + i, bytes([i] * 8)) for i in range(4)]
+    with peer.PeerGroup() as group, LoopbackBus(channel) as bus:
+        receiver = group.start(BusSpec("loopback", channel), "recv")
+        bus.send_many([*frames, peer.stop_frame()])
+        result = receiver.result()
+    assert result["received"] == [peer.frame_to_dict(m) for m in frames]
