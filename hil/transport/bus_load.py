@@ -16,7 +16,7 @@ from functools import lru_cache
 
 import can
 
-from hil.transport.bus_timing import Frame, frame_bits
+from hil.transport.bus_timing import CRC15_POLYNOMIAL, INTERFRAME_SPACE_BITS
 
 __all__ = ["CycleLoad", "cycle_load", "cycle_loads", "frames_by_cycle", "wire_bits"]
 
@@ -31,10 +31,99 @@ class CycleLoad:
     fits: bool
 
 
+def _crc15_table() -> tuple[int, ...]:
+    """The CRC-15 register after the 8 input bits of ``x`` (most significant first) from 0, for
+    every byte ``x``: the register after a byte ``b`` from ``c`` is then
+    ``(c << 8) & 0x7FFF ^ table[(c >> 7) & 0xFF ^ b]`` (the CRC is linear)."""
+    out = []
+    for x in range(256):
+        crc = 0
+        for i in range(7, -1, -1):
+            feedback = ((x >> i) & 1) ^ ((crc >> 14) & 1)
+            crc = (crc << 1) & 0x7FFF
+            if feedback:
+                crc ^= CRC15_POLYNOMIAL
+        out.append(crc)
+    return tuple(out)
+
+
+#: bit stuffing as a state machine: the state is the last bit sent and how many equal bits end
+#: with it (1..4; 5 sends a stuff bit, which starts a run of 1 of the other value), numbered
+#: ``4 * bit + run - 1``, and ``_STUFF_START`` before the first bit
+_STUFF_START = 8
+
+
+def _stuff_bit(state: int, bit: int) -> tuple[int, int]:
+    """(next state, stuff bits sent) after ``bit`` (as :func:`~hil.transport.bus_timing.stuff`)."""
+    last, run = (-1, 0) if state == _STUFF_START else (state >> 2, (state & 3) + 1)
+    run = run + 1 if bit == last else 1
+    if run == 5:
+        return 4 * (1 - bit), 1
+    return 4 * bit + run - 1, 0
+
+
+def _stuff_table() -> tuple[int, ...]:
+    """Per state and byte: the state after the byte's 8 bits | the stuff bits they cost << 4."""
+    out = []
+    for state in range(_STUFF_START + 1):
+        for x in range(256):
+            st, count = state, 0
+            for i in range(7, -1, -1):
+                st, c = _stuff_bit(st, (x >> i) & 1)
+                count += c
+            out.append(st | count << 4)
+    return tuple(out)
+
+
+_CRC15_TABLE = _crc15_table()
+_STUFF_TABLE = _stuff_table()
+#: CRC delimiter, ACK slot and delimiter, EOF, and the interframe space: never stuffed
+_CLASSIC_TAIL_BITS = 1 + 1 + 1 + 7 + INTERFRAME_SPACE_BITS
+
+
 @lru_cache(maxsize=65536)
 def wire_bits(arbitration_id: int, data: bytes, extended: bool) -> int:
-    """Exact bits of a classic CAN data frame on the wire (stuffing from its bits, IFS included)."""
-    return frame_bits(Frame(arbitration_id, data, is_extended_id=extended))
+    """Exact bits of a classic CAN data frame on the wire (stuffing from its bits, IFS included).
+
+    What :func:`hil.transport.bus_timing.frame_bits` gives for it (tests compare the two on
+    frames of every shape), computed byte by byte on integers through two tables (the CRC's and
+    the stuffing's state machine) rather than on lists of bits: the lockstep emulator times
+    every frame of every cycle by it (its TPDOs' data change each cycle, so the cache misses),
+    and the list-based model was 12 % of the emulator's time in a 10 s gymnast run (py-spy);
+    ``benchmarks/bench_wire_bits.py`` prints the two costs side by side."""
+    n_data = len(data)
+    # SOF, identifier (base 11, then SRR IDE and the 18 extension bits), RTR, IDE/r1, r0, DLC
+    if extended:
+        header = (arbitration_id >> 18) << 27 | 0b11 << 25 | (arbitration_id & 0x3FFFF) << 7
+        n = 39 + 8 * n_data
+    else:
+        header = arbitration_id << 7
+        n = 19 + 8 * n_data
+    message = (header | n_data) << (8 * n_data) | int.from_bytes(data, "big")
+    # CRC-15: the bits before the last whole bytes one by one, then byte by byte
+    lead = n % 8
+    crc = 0
+    for i in range(n - 1, n - 1 - lead, -1):
+        feedback = ((message >> i) & 1) ^ ((crc >> 14) & 1)
+        crc = (crc << 1) & 0x7FFF
+        if feedback:
+            crc ^= CRC15_POLYNOMIAL
+    crc_table = _CRC15_TABLE
+    for byte in (message & ((1 << (n - lead)) - 1)).to_bytes((n - lead) // 8, "big"):
+        crc = ((crc << 8) & 0x7FFF) ^ crc_table[((crc >> 7) & 0xFF) ^ byte]
+    # bit stuffing from SOF to the CRC's last bit, likewise
+    region, m = message << 15 | crc, n + 15
+    lead = m % 8
+    state, stuffed = _STUFF_START, 0
+    for i in range(m - 1, m - 1 - lead, -1):
+        state, c = _stuff_bit(state, (region >> i) & 1)
+        stuffed += c
+    stuff_table = _STUFF_TABLE
+    for byte in (region & ((1 << (m - lead)) - 1)).to_bytes((m - lead) // 8, "big"):
+        entry = stuff_table[state << 8 | byte]
+        state = entry & 15
+        stuffed += entry >> 4
+    return n + 15 + stuffed + _CLASSIC_TAIL_BITS
 
 
 def cycle_load(frames: int, bits: int, *, bitrate: float, period: float) -> CycleLoad:
