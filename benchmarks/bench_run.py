@@ -88,6 +88,13 @@ def _median(values: list[float]) -> str:
     return f"{statistics.median(values):.2f} (runs: {', '.join(f'{v:.2f}' for v in values)})"
 
 
+def _lost(report: dict[str, Any]) -> int:
+    """Frames a run's recorder lost: the kernel's drops (datagrams: on loopback a lockstep burst
+    is one) or its senders' sequence gaps (frames), the larger (hil.results.frames_log)."""
+    rec = report.get("recorder") or {}
+    return max(int(rec.get("kernel_drops") or 0), int(rec.get("sequence_gaps") or 0))
+
+
 def end_to_end(tmp: Path, repeats: int, memory: bool) -> None:
     print("0. end to end, gymnast Case 1 --duration 10, default outputs (command to exit)")
     walls: list[float] = []
@@ -100,7 +107,7 @@ def end_to_end(tmp: Path, repeats: int, memory: bool) -> None:
         for k, v in r.get("phases_s", {}).items():
             phases.setdefault(k, []).append(v)
         loops["gymnast_case1"].append(r["realtime_factor"])
-        lost += int((r.get("recorder") or {}).get("kernel_drops") or 0)
+        lost += _lost(r)
         r, _ = timed(
             "gymnast_case1.toml",
             tmp / f"e2e_sc{i}",
@@ -112,14 +119,14 @@ def end_to_end(tmp: Path, repeats: int, memory: bool) -> None:
         loops["servo_coupled"].append(r["realtime_factor"])
         r, _ = timed("motor_step.toml", tmp / f"e2e_motor{i}", "--duration", "5")
         loops["motor_step"].append(r["realtime_factor"])
-        lost += int((r.get("recorder") or {}).get("kernel_drops") or 0)
+        lost += _lost(r)
     print(f"   hil run, command to exit: median {_median(walls)} s  (target <= 8, aim 5)")
     for k, v in phases.items():
         print(f"     {k:14s} {_median(v)} s")
     targets = {"gymnast_case1": 4.0, "servo_coupled": 4.0, "motor_step": 6.0}
     for k, v in loops.items():
         print(f"   loop factor {k:14s} median {_median(v)} x real time  (target >= {targets[k]:g})")
-    print(f"   frames the recorder's socket dropped, all runs: {lost}")
+    print(f"   frames the recorder lost, all runs: {lost}")
     if memory:
         import resource
 

@@ -46,7 +46,9 @@ emulator's answers to a SYNC) goes as one datagram of up to ``MAX_BURST`` frames
 Every frame of it has its own sequence number (the first's, plus its place), and the receivers
 see single frames, in order, each with the datagram's receive timestamp (the frames were handed
 to the kernel at once). A datagram costs a send and a wake-up of every receiver, whatever it
-carries (MEASURED). What a receiver
+carries: a 10 s lockstep gymnast run moves 3 datagrams a cycle instead of 9, and its processes'
+system time fell from 3.5-4.0 s to 2.9-3.2 s (three runs each, side by side, this 2-core VM; the
+loop's wall time moved less than the machine's noise). What a receiver
 has read of a burst and not yet handed out is queued in the bus object, so the socket's
 ``fileno()`` is not readable for it: read with ``recv`` (python-can's threaded ``Notifier`` does),
 not by waiting for the file descriptor alone.
