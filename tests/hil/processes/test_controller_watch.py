@@ -30,6 +30,7 @@ from drives import cob_ids
 from drives.cia402 import Cia402State, state_from_statusword
 from hil.results.rundir import INCIDENTS, PROGRESS, ready_file
 from hil.transport.bus import BusSpec, open_bus
+from hil.transport.end_of_cycle import is_end_of_cycle
 
 from .conftest import MOTOR_STEP
 
@@ -54,8 +55,16 @@ def _scenario(tmp_path: Path, **control: str) -> Path:
     return path
 
 
-def _inject(out: Path, act: Injector, stop: threading.Event, errors: list[BaseException]) -> None:
-    """Join the run's bus once the emulator is on it; call ``act(bus, k)`` after each SYNC k."""
+def _inject(
+    out: Path,
+    act: Injector,
+    stop: threading.Event,
+    errors: list[BaseException],
+    after_burst: bool = False,
+) -> None:
+    """Join the run's bus once the emulator is on it; call ``act(bus, k)`` after each SYNC k
+    (``after_burst``: after the emulator's burst for it, its end-of-cycle frame, so that what
+    ``act`` sends is read in the master's next cycle, whatever the wall clock's timing)."""
     try:
         ready = out / ready_file("emulator")
         while not ready.exists():
@@ -67,7 +76,9 @@ def _inject(out: Path, act: Injector, stop: threading.Event, errors: list[BaseEx
             k = 0
             while not stop.is_set():
                 msg = bus.recv(0.05)
-                if msg is not None and msg.arbitration_id == cob_ids.SYNC:
+                if msg is None:
+                    continue
+                if is_end_of_cycle(msg) if after_burst else msg.arbitration_id == cob_ids.SYNC:
                     act(bus, k)
                     k += 1
     except BaseException as err:  # reported by the test
@@ -93,11 +104,14 @@ def _hil_run(
     act: Injector | None,
     *args: str,
     during: Callable[[Path], None] | None = None,
+    after_burst: bool = False,
 ) -> tuple[int, dict[str, Any], Path]:
     out = tmp_path / "run"
     stop, errors = threading.Event(), list[BaseException]()
     injector = (
-        threading.Thread(target=_inject, args=(out, act, stop, errors)) if act is not None else None
+        threading.Thread(target=_inject, args=(out, act, stop, errors, after_burst))
+        if act is not None
+        else None
     )
     if injector is not None:
         injector.start()
@@ -136,9 +150,10 @@ def _frames(out: Path) -> list[can.Message]:
         return list(reader)
 
 
-def _assert_safe_stop(out: Path, report: dict[str, Any]) -> int:
+def _assert_safe_stop(out: Path, report: dict[str, Any], fake: bytes | None = None) -> int:
     """Quick stop in the RPDOs, never a non-zero torque after it, the drive's last state
-    SWITCH ON DISABLED; returns the SYNC cycles from the quick stop to SWITCH ON DISABLED."""
+    SWITCH ON DISABLED; returns the SYNC cycles from the quick stop to SWITCH ON DISABLED.
+    ``fake``: the data of a third bus object's TPDO1s, left out of the drive's states."""
     frames = _frames(out)
     rpdos = [
         (i, struct.unpack_from("<Hh", m.data))
@@ -151,7 +166,7 @@ def _assert_safe_stop(out: Path, report: dict[str, Any]) -> int:
     states = [
         (i, state_from_statusword(struct.unpack_from("<H", m.data)[0]))
         for i, m in enumerate(frames)
-        if m.arbitration_id == TPDO1 and len(m.data) == 8 and i > first_qs
+        if m.arbitration_id == TPDO1 and len(m.data) == 8 and i > first_qs and bytes(m.data) != fake
     ]
     disabled = next(i for i, st in states if st == Cia402State.SWITCH_ON_DISABLED)
     assert states[-1][1] == Cia402State.SWITCH_ON_DISABLED, states[-3:]
@@ -232,20 +247,23 @@ def test_boot_up_of_a_node_stops_the_run(tmp_path: Path) -> None:
 
 
 def test_duplicate_node_id_stops_the_run(tmp_path: Path) -> None:
-    """A second node 1 answers every SYNC from AT_SYNC on with its own TPDO1."""
+    """A second node 1 answers every SYNC from AT_SYNC on with its own TPDO1, after the
+    emulator's burst: the master reads it in its next cycle, beside the real node's (when a third
+    bus object's frame comes relative to the burst is the wall clock's; a frame that came before
+    the burst in one cycle and after it in the next would leave a cycle with one TPDO1)."""
     fake = _msg(TPDO1, struct.pack("<HiH", 0x0627, 12345, 0))
 
     def act(bus: can.BusABC, k: int) -> None:
         if k >= AT_SYNC:
             bus.send(fake)
 
-    code, report, out = _hil_run(tmp_path, MOTOR_STEP, act, "--duration", "2")
+    code, report, out = _hil_run(tmp_path, MOTOR_STEP, act, "--duration", "2", after_burst=True)
     inc = _assert_failed(code, report, "duplicate_id")
     assert inc["node"] == 1
     # two TPDOs of node 1 in max_missing_cycles + 1 = 4 cycles in a row (a late TPDO of a
-    # node catching up makes two in one cycle, never in four)
-    assert AT_SYNC + 3 <= inc["cycle"] <= AT_SYNC + 3 + 2
-    _assert_safe_stop(out, report)
+    # node catching up makes two in one cycle, never in four), from AT_SYNC + 1
+    assert AT_SYNC + 4 <= inc["cycle"] <= AT_SYNC + 4 + 1
+    _assert_safe_stop(out, report, bytes(fake.data))
 
 
 def _second_device(out: Path, stop: threading.Event, errors: list[BaseException]) -> None:
