@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
@@ -239,21 +240,13 @@ def test_python_can_logger_listens_on_loopback(tmp_path: Path) -> None:
 
 # -- bursts: several frames in one datagram (LoopbackBus.send_many) ----------------------------
 def _datagrams(sock: socket.socket) -> list[bytes]:
-    """What is queued on a raw socket of the channel, datagram by datagram."""
+    """What is queued on a raw socket of the channel, datagram by datagram. Called once another
+    member of the group has read the frames: the kernel queues a multicast datagram on every
+    member's socket in the sender's one ``sendto``, so nothing more is on its way."""
     out: list[bytes] = []
-    deadline = time.monotonic() + 1.0
-    while time.monotonic() < deadline:
-        try:
+    with contextlib.suppress(BlockingIOError):
+        while True:
             out.append(sock.recv(65536))
-        except BlockingIOError:
-            if out:
-                time.sleep(0.05)  # anything more would have come by now
-                try:
-                    out.append(sock.recv(65536))
-                except BlockingIOError:
-                    return out
-            else:
-                time.sleep(0.001)
     return out
 
 
@@ -267,9 +260,9 @@ def test_a_burst_is_one_datagram_and_every_frame_comes_as_sent() -> None:
         with LoopbackBus(channel) as tx, LoopbackBus(channel) as rx:
             t0 = time.time()
             tx.send_many(frames)
-            assert len(_datagrams(raw)) == 1
             got = [rx.recv(1.0) for _ in frames]
             assert rx.recv(0.05) is None
+            assert len(_datagrams(raw)) == 1
             assert tx.stats.sent == len(frames)
             assert rx.stats.received == len(frames)
             assert rx.stats.sequence_gaps == 0
@@ -296,8 +289,8 @@ def test_bursts_and_single_frames_share_one_sequence() -> None:
             tx.send(std(0x100))
             tx.send_many([std(0x200 + i % 0x100, i.to_bytes(2, "big")) for i in range(n)])
             tx.send(std(0x101))
-            assert len(_datagrams(raw)) == 1 + 2 + 1
             ids = [m.arbitration_id for m in iter(lambda: rx.recv(0.2), None)]
+            assert len(_datagrams(raw)) == 1 + 2 + 1
             stats = rx.stats
     finally:
         raw.close()
