@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("run", "run a scenario over the bus: recorder, emulator and controller processes"),
     "report": ("report", "rebuild a run directory's report and plots from its files"),
     "dbc": ("dbc", "write a scenario's bus as a DBC file: every node's PDOs, scaled, with units"),
+    "sweep": ("sweep", "run a grid of lockstep runs on Dask and find each axis's margin"),
     "vcan": ("vcan", "run a command with SocketCAN vcan interfaces, even on a kernel without CAN"),
 }
 

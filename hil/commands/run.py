@@ -68,6 +68,13 @@ def register(sub: Any, name: str, help_text: str) -> None:
         "--no-recording", action="store_true", help="write no rerun recording (.rrd files)"
     )
     p.add_argument(
+        "--plots",
+        choices=("all", "none"),
+        default="all",
+        help="the report's plots (plots/*.png, linked from report.md): all (default), or none "
+        "(hil sweep's points; `hil report RUN_DIR` draws them later)",
+    )
+    p.add_argument(
         "--viewer",
         action="store_true",
         help="spawn a rerun viewer (or use the one on --viewer-port) and stream the run live",
@@ -341,9 +348,11 @@ def run(args: argparse.Namespace) -> int:
         stalls=_stalls(variant, out),
     )
     # the report's plotting modules load while the run goes (this process only watches it), so
-    # that the report is out sooner after the run ends
+    # that the report is out sooner after the run ends (nothing to load without plots)
     warm = threading.Thread(
-        target=importlib.import_module, args=("hil.results.plots",), daemon=True
+        target=importlib.import_module,
+        args=("hil.results.plots" if args.plots != "none" else "hil.results.report",),
+        daemon=True,
     )
     warm.start()
     from hil.processes.clock import process_settings
@@ -377,6 +386,7 @@ def run(args: argparse.Namespace) -> int:
             failure=sup.failure,
             exit_codes=sup.exit_codes,
             phases=phases,
+            plots=args.plots != "none",
         )
     finally:
         for sig, handler in previous.items():

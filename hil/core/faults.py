@@ -403,8 +403,9 @@ def _delay_params(t: Mapping[str, Any], bad: Any, out: dict[str, Any]) -> None:
             bad("delay_us", "a delay of 0 µs without jitter delays nothing")
     elif jitter not in JITTERS:
         bad("jitter", f"(={jitter!r}) must be one of {', '.join(JITTERS)}")
-    elif not _number(spread) or spread <= 0:
-        bad("jitter_us", f"(={spread!r}) is required with jitter: a number of µs > 0")
+    elif not _number(spread) or spread < 0:
+        # 0 is allowed: no jitter (the nominal point of a jitter sweep, hil sweep)
+        bad("jitter_us", f"(={spread!r}) is required with jitter: a number of µs >= 0")
     else:
         out["jitter"] = jitter
         out["jitter_us"] = float(spread)
