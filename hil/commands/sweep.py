@@ -22,6 +22,7 @@ import hashlib
 import json
 import math
 import os
+import shutil
 import signal
 import sys
 import time
@@ -41,6 +42,8 @@ ROW_JSON = "row.json"
 #: a point's wall-clock limit: this, plus this many seconds per simulated second
 TIMEOUT_BASE_S = 120.0
 TIMEOUT_PER_SIM_S = 30.0
+#: how long a --scheduler's cluster may take to have a worker, s
+WORKERS_TIMEOUT_S = 60.0
 
 
 def register(sub: Any, name: str, help_text: str) -> None:
@@ -98,10 +101,16 @@ def run(args: argparse.Namespace) -> int:
     points = sweep.points()
     out: Path = args.out or Path("runs") / f"sweep-{sweep.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     text = sweep.path.read_text(encoding="utf-8")
+    fresh = not out.exists()
     rows = _prepare_out(out, sweep, text, points, resume=args.resume)
     todo = [p for p in points if p.name not in rows]
     # every point checked before anything starts (hil check's checks), each named
-    docs, labels, durations = _check_points(sweep, points, out)
+    try:
+        docs, labels, durations = _check_points(sweep, points, out)
+    except ConfigError:
+        if fresh:  # nothing ran: the directory made for it goes (the same --out works again)
+            shutil.rmtree(out, ignore_errors=True)
+        raise
     say = _Progress(len(points), len(points) - len(todo), quiet=args.quiet)
     manifest: dict[str, Any] = {
         "sweep_file": str(sweep.path.resolve()),
@@ -320,7 +329,10 @@ def _check_points(
         if digest not in cache:
             cache[digest] = check_scenario(path, mode="lockstep").problems
         if cache[digest]:
-            problems += [f"point {p.name} ({values}): {q}" for q in dict.fromkeys(cache[digest])]
+            problems += [
+                f"point {p.name} ({values}): {q.replace(str(path), 'its scenario')}"
+                for q in dict.fromkeys(cache[digest])
+            ]
             continue
         variant = load_scenario(path).variants[0]
         durations[p.name] = variant.control.duration_s
@@ -461,6 +473,13 @@ class _Engine:
             finally:
                 signal.signal(signal.SIGINT, before)
             self.client = Client(self.cluster)
+        try:  # a cluster without workers would hold the points for ever
+            self.client.wait_for_workers(1, timeout=WORKERS_TIMEOUT_S)
+        except TimeoutError as err:
+            raise ConfigError(
+                f"--scheduler {self.args.scheduler}: no Dask worker joined the scheduler in "
+                f"{WORKERS_TIMEOUT_S:g} s (start one: dask worker {self.args.scheduler})"
+            ) from err
         self.workers = len(self.client.scheduler_info().get("workers", {}))
         self.event = Event(self.event_name, client=self.client)
 

@@ -13,6 +13,7 @@ __all__ = [
     "BusError",
     "BusTimeoutError",
     "ConfigError",
+    "ControlError",
     "HilError",
     "ModelError",
     "ProtocolError",
@@ -37,6 +38,10 @@ class ModelError(HilError, ValueError):
 
 class SingularityError(ModelError):
     """A mechanism configuration cannot be assembled or lies too close to a singularity."""
+
+
+class ControlError(HilError, ArithmeticError):
+    """The control law gave a command no drive can take (not finite: the loop diverged)."""
 
 
 class BusError(HilError, OSError):

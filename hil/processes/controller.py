@@ -96,7 +96,7 @@ from drives.client import (
 from drives.nmt import ALL_NODES, NmtCommand, NmtState, heartbeat_message, nmt_message, sync_message
 from drives.watch import Incident, NodeWatch
 from hil.core.config import BusConfig, Variant
-from hil.core.errors import BusTimeoutError, HilError, ProtocolError
+from hil.core.errors import BusTimeoutError, ControlError, HilError, ProtocolError
 from hil.processes.bus_plan import BusPlan, NodeIds
 from hil.processes.clock import (
     FixedRateClock,
@@ -784,6 +784,11 @@ class ControllerProcess:
         rated torque and clamped to its 0x6072; returns when the last was sent (monotonic s)."""
         torque, nm_pm, limits, permille = out.torque, s.nm_pm, s.limits, s.permille
         for i in range(len(permille)):
+            if not math.isfinite(torque[i]):  # the finally of run() stops the drives
+                raise ControlError(
+                    f"cycle {self.cycles_done}: the law's torque command for drive "
+                    f"{self.ids.drives[i]} is {torque[i]} (not finite): the loop diverged"
+                )
             pm = round(torque[i] / nm_pm[i])
             permille[i] = max(-limits[i], min(limits[i], pm))
         if s.controlwords is None:

@@ -189,5 +189,10 @@ def nis_figures(nis: FloatArray | None) -> dict[str, float | None]:
 
 def rms(err: FloatArray) -> float | None:
     """RMS over the samples where the truth is known (a bus run's truth can be shorter)."""
-    e = err[np.isfinite(err)]
-    return float(np.sqrt(np.mean(e**2))) if e.size else None
+    e = np.abs(err[np.isfinite(err)])
+    if not e.size:
+        return None
+    # scaled by the largest error, as hypot does: the squares of a diverged run's errors (a
+    # gymnast that fell, its filter far off) overflow to inf, which no report may hold
+    top = float(np.max(e))
+    return top * float(np.sqrt(np.mean((e / top) ** 2))) if top > 0 else 0.0

@@ -314,21 +314,24 @@ def write_plots(
         a, b = axes[0], axes[1]
         rest = {k: v for k, v in nominal.items() if k not in (a.key, b.key)}
         sel = [r for r in rows if all(_key(r.get(f"axis.{k}")) == _key(v) for k, v in rest.items())]
+        # a numeric axis in the order of its values (its list may go both ways from nominal)
+        a_vals = sorted(a.values) if a.numeric else list(a.values)
+        b_vals = sorted(b.values) if b.numeric else list(b.values)
         status: dict[tuple[int, int], bool] = {}
         for r in sel:
             try:
-                i = [_key(v) for v in a.values].index(_key(r.get(f"axis.{a.key}")))
-                j = [_key(v) for v in b.values].index(_key(r.get(f"axis.{b.key}")))
+                i = [_key(v) for v in a_vals].index(_key(r.get(f"axis.{a.key}")))
+                j = [_key(v) for v in b_vals].index(_key(r.get(f"axis.{b.key}")))
             except ValueError:  # a refinement's value: not on the grid
                 continue
             status[i, j] = status.get((i, j), True) and bool(r.get("passed"))
         import numpy as np
 
-        grid_v = np.full((len(b.values), len(a.values)), np.nan)
+        grid_v = np.full((len(b_vals), len(a_vals)), np.nan)
         for (i, j), p in status.items():
             grid_v[j, i] = 1.0 if p else 0.0
         fig, ax = plt.subplots(
-            figsize=(1.0 + 0.6 * len(a.values), 1.2 + 0.45 * len(b.values)), layout="constrained"
+            figsize=(1.0 + 0.6 * len(a_vals), 1.2 + 0.45 * len(b_vals)), layout="constrained"
         )
         from matplotlib.colors import ListedColormap
 
@@ -340,8 +343,8 @@ def write_plots(
             origin="lower",
             aspect="auto",
         )
-        ax.set_xticks(range(len(a.values)), [str(v) for v in a.values], fontsize=7, rotation=45)
-        ax.set_yticks(range(len(b.values)), [str(v) for v in b.values], fontsize=7)
+        ax.set_xticks(range(len(a_vals)), [str(v) for v in a_vals], fontsize=7, rotation=45)
+        ax.set_yticks(range(len(b_vals)), [str(v) for v in b_vals], fontsize=7)
         ax.set_xlabel(a.key, fontsize=8)
         ax.set_ylabel(b.key, fontsize=8)
         ax.set_title("pass (green) / fail (red); blank: not run", fontsize=9)

@@ -73,3 +73,18 @@ def test_balance_converged_from_the_last_entry() -> None:
     f2 = balance_figures(t, err + 0.01, speed, np.ones((100, 1)))
     assert not f2.converged
     assert f2.settling_time_s is None
+
+
+def test_rms_of_a_diverged_run_is_finite_where_the_squares_overflow() -> None:
+    """A gymnast that fell under a long TPDO delay left Kalman errors near 1e200 rad/s: their
+    squares overflow to inf, which report.json (JSON, no inf) cannot hold. The RMS is scaled."""
+    from hil.results.figures import rms
+
+    big = np.array([3e200, -4e200, np.nan])
+    value = rms(big)
+    assert value is not None
+    assert np.isfinite(value)
+    assert value == pytest.approx(np.sqrt((9 + 16) / 2) * 1e200, rel=1e-12)
+    assert rms(np.array([3.0, -4.0])) == pytest.approx(np.sqrt(12.5), rel=1e-15)
+    assert rms(np.zeros(3)) == 0.0
+    assert rms(np.array([np.nan])) is None
