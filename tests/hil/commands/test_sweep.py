@@ -12,7 +12,6 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -104,20 +103,20 @@ def _same(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 @pytest.fixture(scope="module")
-def embedded(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, str, str, int]]:
+def embedded(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str, str, int]:
     tmp = tmp_path_factory.mktemp("sweep")
     out = tmp / "out"
     proc = _start(str(_sweep_file(tmp, 0.3)), "--workers", "2", "--out", str(out))
     watch = _Watch(proc.pid)
     stdout, stderr = proc.communicate(timeout=240)
     assert not watch.left(), "processes left after the sweep"
-    yield out, stdout, stderr, proc.returncode
+    return out, stdout, stderr, proc.returncode
 
 
 def test_four_points_on_the_embedded_cluster_each_a_row_of_its_own_report(
     embedded: tuple[Path, str, str, int],
 ) -> None:
-    out, stdout, stderr, code = embedded
+    out, _, stderr, code = embedded
     assert code == 0, stderr
     assert "embedded Dask LocalCluster of 2 workers" in stderr
     assert "4/4 points" in stderr
@@ -186,7 +185,7 @@ def test_the_same_sweep_through_a_running_dask_scheduler_gives_the_same_rows(
         )  # fmt: skip
         out = tmp_path / "out"
         proc = _start(str(_sweep_file(tmp_path, 0.3)), "--scheduler", address, "--out", str(out))
-        stdout, stderr = proc.communicate(timeout=240)
+        _, stderr = proc.communicate(timeout=240)
         assert proc.returncode == 0, stderr
         assert f"the Dask cluster at {address} (1 workers)" in stderr
         assert _same(_rows(out)) == _same(_rows(embedded[0]))
@@ -216,7 +215,7 @@ def test_a_point_killed_under_the_sweep_is_a_row_with_its_error_and_the_sweep_go
                 break
         time.sleep(0.05)
     assert killed is not None, "the point's hil run was not seen running"
-    stdout, stderr = proc.communicate(timeout=240)
+    _, stderr = proc.communicate(timeout=240)
     assert not watch.left(), "processes left after the sweep"
     assert proc.returncode == 0, stderr  # the nominal point (p0000) passes
     rows = {r["point"]: r for r in _rows(out)}
@@ -225,9 +224,10 @@ def test_a_point_killed_under_the_sweep_is_a_row_with_its_error_and_the_sweep_go
     assert rows["p0001"]["error"] == "hil run was killed by SIGKILL"
     assert rows["p0001"]["passed"] is False
     assert all(rows[p]["outcome"] == "ok" for p in ("p0000", "p0002", "p0003"))
-    assert "`p0001` (controller.params.fuzzy.Ku=0.4, control.rate_hz=500.0): hil run was " in (
-        out / "sweep.md"
-    ).read_text()
+    assert (
+        "`p0001` (controller.params.fuzzy.Ku=0.4, control.rate_hz=500.0): hil run was "
+        in (out / "sweep.md").read_text()
+    )
 
 
 def test_ctrl_c_cancels_the_running_points_leaves_no_process_and_resume_finishes(
@@ -251,7 +251,7 @@ def test_ctrl_c_cancels_the_running_points_leaves_no_process_and_resume_finishes
         time.sleep(0.05)
     assert running, "no point was seen running after one was done"
     os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C at the terminal: the whole process group
-    stdout, stderr = proc.communicate(timeout=120)
+    _, stderr = proc.communicate(timeout=120)
     assert not watch.left(), "processes left after Ctrl-C"
     assert proc.returncode == 130, stderr
     assert "interrupted: cancelling the points still running" in stderr
@@ -268,7 +268,7 @@ def test_ctrl_c_cancels_the_running_points_leaves_no_process_and_resume_finishes
             assert not (out / "points" / name / "row.json").exists()
     again = _start(str(sweep), "--workers", "2", "--out", str(out), "--resume")
     watch = _Watch(again.pid)
-    stdout, stderr = again.communicate(timeout=240)
+    _, stderr = again.communicate(timeout=240)
     assert not watch.left()
     assert again.returncode == 0, stderr
     assert f"6 points, {len(first)} done before (--resume)" in stderr

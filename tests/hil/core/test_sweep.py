@@ -32,7 +32,7 @@ def _sweep(tmp_path: Path, body: str, scenario: Path = GYMNAST) -> Path:
         ('[axes]\n"control.rate_hz" = [1.0, 1.0]\n', "has a value twice"),
         ('seeds = [1, 1]\n[axes]\n"control.rate_hz" = [1.0]\n', "seeds: has a seed twice"),
         ('colour = 1\n[axes]\n"control.rate_hz" = [1.0]\n', "colour: unknown key"),
-        ("samples = 0\n[axes]\n\"control.rate_hz\" = [1.0]\n", "samples: (=0)"),
+        ('samples = 0\n[axes]\n"control.rate_hz" = [1.0]\n', "samples: (=0)"),
         ('[set]\n"control.rate_hz" = 1.0\n[axes]\n"control.rate_hz" = [1.0]\n', "also in [set]"),
         ("", "axes: is required"),
     ],
