@@ -165,11 +165,11 @@ def test_the_same_sweep_through_a_running_dask_scheduler_gives_the_same_rows(
 ) -> None:
     dask = Path(sys.executable).with_name("dask")
     file = tmp_path / "scheduler.json"
-    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
     scheduler = subprocess.Popen(
         [str(dask), "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
          "--scheduler-file", str(file)],
-        **quiet,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
     )  # fmt: skip
     worker = None
     try:
@@ -181,7 +181,8 @@ def test_the_same_sweep_through_a_running_dask_scheduler_gives_the_same_rows(
         worker = subprocess.Popen(
             [str(dask), "worker", "--scheduler-file", str(file), "--nworkers", "1",
              "--nthreads", "1", "--no-dashboard", "--host", "127.0.0.1"],
-            **quiet,
+            stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
         )  # fmt: skip
         out = tmp_path / "out"
         proc = _start(str(_sweep_file(tmp_path, 0.3)), "--scheduler", address, "--out", str(out))
