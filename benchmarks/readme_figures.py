@@ -12,6 +12,13 @@ paper's column is the papers' text. The tables sit in README.md between ``<!-- r
 NAME -->`` and ``<!-- /readme_figures:NAME -->``; nothing else of the README is touched. Speed and
 realtime figures depend on the machine: they come from ``benchmarks/bench_run.py`` and are not
 written or checked here.
+
+    python benchmarks/readme_figures.py --only sweeps --write   # the shipped sweeps' margins
+
+The sweeps table (the margins of ``sweeps/*.toml``, by ``hil sweep``; lockstep, so the same on
+every machine) takes minutes of runs: it is written and checked only when named with ``--only
+sweeps``, never by a bare ``--check`` (CI's). ``--write`` also copies the gymnast delay sweep's
+plot of every figure against the delay (the staircase) to docs/sweep_gymnast_delay.png.
 """
 
 from __future__ import annotations
@@ -37,6 +44,16 @@ REPO = Path(__file__).resolve().parents[1]
 README = REPO / "README.md"
 SCENARIOS = REPO / "scenarios"
 TABLES = ("offline", "lockstep")
+#: written and checked only when named (``--only sweeps``): minutes of runs, not for CI
+SLOW_TABLES = ("sweeps",)
+SWEEPS = REPO / "sweeps"
+#: the shipped sweeps, and the ``hil sweep`` arguments of each beyond --out
+SHIPPED_SWEEPS = {
+    "gymnast_delay": (),
+    "motor_gains": ("--refine", "controller.params.fuzzy.Ku", "--tolerance", "0.01"),
+}
+#: the staircase of the gymnast's delay sweep, copied from its sweep.md's plots (--write)
+STAIRCASE_PNG = REPO / "docs" / "sweep_gymnast_delay.png"
 #: the variants of motor_step_disturbance.toml, in the README's order
 DISTURBANCE_VARIANTS = ("fuzzy_pid", "fuzzy", "pid_zn")
 
@@ -335,6 +352,50 @@ def lockstep_table() -> str:
 
 
 # -- README.md --------------------------------------------------------------------------------
+# -- the sweeps' margins (issue 18) --------------------------------------------------------------
+def sweeps_table(keep: Path | None = None) -> str:
+    """The margins of the shipped sweeps (``hil sweep`` on the embedded cluster, lockstep: the
+    same on every machine). ``keep``: copy the gymnast delay sweep's staircase plot there."""
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="readme-sweeps-") as tmp:
+        for name, extra in SHIPPED_SWEEPS.items():
+            out = Path(tmp) / name
+            r = subprocess.run(
+                [sys.executable, "-m", "hil", "sweep", str(SWEEPS / f"{name}.toml"),
+                 "--out", str(out), "--quiet", *extra],
+                capture_output=True,
+                text=True,
+                cwd=REPO,
+                timeout=3600,
+                check=False,
+            )  # fmt: skip
+            if r.returncode not in (0, 3) or not (out / "sweep.json").exists():
+                raise SystemExit(f"readme_figures: hil sweep {name} failed:\n{r.stderr}")
+            sweep = json.loads((out / "sweep.json").read_text())
+            points = len(sweep["points"]) + len(sweep.get("refined", []))
+            for m in sweep["margins"]:
+                rows.append(
+                    (
+                        f"`{name}` ({points} runs)",
+                        f"`{m['axis']}` {'↑' if m['side'] == 'up' else '↓'}",
+                        f"{m['nominal']:g}",
+                        "nominal fails" if m["last_pass"] is None else f"{m['last_pass']:g}",
+                        "none tested" if m["first_fail"] is None else f"{m['first_fail']:g}",
+                        ("bisection; " if m["refined"] else "")
+                        + (
+                            f"not monotone: {', '.join(f'{v:g}' for v in m['passes_again'])} "
+                            "pass again"
+                            if m["passes_again"]
+                            else ""
+                        ),
+                    )
+                )
+            if keep is not None and name == "gymnast_delay":
+                png = out / "plots" / "against_faults_0_delay_us.png"
+                keep.write_bytes(png.read_bytes())
+    return _markdown(("sweep", "axis", "nominal", "passes up to", "first failing", "note"), rows)
+
+
 def _markdown(header: tuple[str, ...], rows: Sequence[tuple[str, ...]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "| " + " | ".join("---" for _ in header) + " |"]
     lines += ["| " + " | ".join(row) + " |" for row in rows]
@@ -363,10 +424,19 @@ def main(argv: list[str] | None = None) -> int:
     what = p.add_mutually_exclusive_group()
     what.add_argument("--write", action="store_true", help="rewrite the tables in README.md")
     what.add_argument("--check", action="store_true", help="fail where README.md differs")
-    p.add_argument("--only", choices=TABLES, help="just this table")
+    p.add_argument(
+        "--only",
+        choices=TABLES + SLOW_TABLES,
+        help="just this table (sweeps: the shipped sweeps' margins, minutes of runs, only so)",
+    )
     args = p.parse_args(argv)
-    makers = {"offline": offline_table, "lockstep": lockstep_table}
-    tables = {name: makers[name]() for name in TABLES if args.only in (None, name)}
+    makers = {
+        "offline": offline_table,
+        "lockstep": lockstep_table,
+        "sweeps": lambda: sweeps_table(STAIRCASE_PNG if args.write else None),
+    }
+    names = [args.only] if args.only else list(TABLES)
+    tables = {name: makers[name]() for name in names}
     if not (args.write or args.check):
         for name, table in tables.items():
             print(f"{name}:\n{table}\n")

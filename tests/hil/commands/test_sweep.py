@@ -298,3 +298,50 @@ def test_a_bad_point_is_named_before_anything_runs(tmp_path: Path) -> None:
     _, stderr = again.communicate(timeout=120)
     assert again.returncode == 2
     assert "not empty; give --resume" in stderr
+
+
+def test_refine_bisects_the_margin_within_the_tolerance_in_a_bounded_number_of_runs(
+    tmp_path: Path,
+) -> None:
+    path = tmp_path / "ku.toml"
+    path.write_text(
+        f'scenario = "{MOTOR}"\nvariant = "fuzzy_pid"\n'
+        '[axes]\n"controller.params.fuzzy.Ku" = [0.4, 0.3]\n'  # 0.3: the rise time fails
+    )
+    out = tmp_path / "out"
+    proc = _start(
+        str(path), "--workers", "2", "--out", str(out),
+        "--refine", "controller.params.fuzzy.Ku", "--tolerance", "0.02",
+    )  # fmt: skip
+    _, stderr = proc.communicate(timeout=240)
+    assert proc.returncode == 0, stderr
+    rows = _rows(out)
+    grid = {r["axis.controller.params.fuzzy.Ku"]: r["passed"] for r in rows if not r["refined"]}
+    assert grid == {0.4: True, 0.3: False}
+    refined = [r for r in rows if r["refined"]]
+    # 0.1 wide, halved until at most 0.02: three midpoints (0.35, then 0.325 or 0.375, ...)
+    assert len(refined) == 3
+    assert refined[0]["axis.controller.params.fuzzy.Ku"] == pytest.approx(0.35)
+    (m,) = json.loads((out / "sweep.json").read_text())["margins"][:1]
+    assert m["refined"] is True
+    assert abs(m["last_pass"] - m["first_fail"]) <= 0.02
+    # the bracket is what the runs said: the last pass passed, the first fail failed
+    by_value = {r["axis.controller.params.fuzzy.Ku"]: r["passed"] for r in rows}
+    assert by_value[m["last_pass"]] is True
+    assert by_value[m["first_fail"]] is False
+    assert 0.3 <= m["first_fail"] < m["last_pass"] <= 0.4
+
+
+def test_a_failing_nominal_point_is_said_first_and_exits_3(tmp_path: Path) -> None:
+    path = tmp_path / "bad_nominal.toml"
+    path.write_text(
+        f'scenario = "{MOTOR}"\nvariant = "fuzzy_pid"\n'
+        '[axes]\n"controller.params.fuzzy.Ku" = [0.2]\n'  # the rise time fails at 0.2
+    )
+    out = tmp_path / "out"
+    proc = _start(str(path), "--workers", "1", "--out", str(out))
+    stdout, stderr = proc.communicate(timeout=240)
+    assert proc.returncode == 3, stderr
+    assert "the nominal point fails" in stdout
+    md = (out / "sweep.md").read_text().splitlines()
+    assert md[2].startswith("**The nominal point fails** (p0000: rise_time_s_max")
