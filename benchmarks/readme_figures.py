@@ -49,7 +49,7 @@ SLOW_TABLES = ("sweeps",)
 SWEEPS = REPO / "sweeps"
 #: the shipped sweeps, and the ``hil sweep`` arguments of each beyond --out
 SHIPPED_SWEEPS = {
-    "gymnast_delay": (),
+    "gymnast_delay": ("--refine", "faults.0.delay_us", "--tolerance", "10"),
     "motor_gains": ("--refine", "controller.params.fuzzy.Ku", "--tolerance", "0.01"),
 }
 #: the staircase of the gymnast's delay sweep, copied from its sweep.md's plots (--write)
@@ -381,12 +381,17 @@ def sweeps_table(keep: Path | None = None) -> str:
                         f"{m['nominal']:g}",
                         "nominal fails" if m["last_pass"] is None else f"{m['last_pass']:g}",
                         "none tested" if m["first_fail"] is None else f"{m['first_fail']:g}",
-                        ("bisection; " if m["refined"] else "")
-                        + (
-                            f"not monotone: {', '.join(f'{v:g}' for v in m['passes_again'])} "
-                            "pass again"
-                            if m["passes_again"]
-                            else ""
+                        "; ".join(
+                            (["refined by bisection"] if m["refined"] else [])
+                            + (
+                                [
+                                    "not monotone: "
+                                    + ", ".join(f"{v:g}" for v in m["passes_again"])
+                                    + " pass again"
+                                ]
+                                if m["passes_again"]
+                                else []
+                            )
                         ),
                     )
                 )
