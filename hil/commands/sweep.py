@@ -103,14 +103,17 @@ def run(args: argparse.Namespace) -> int:
     text = sweep.path.read_text(encoding="utf-8")
     fresh = not out.exists()
     rows = _prepare_out(out, sweep, text, points, resume=args.resume)
-    todo = [p for p in points if p.name not in rows]
     # every point checked before anything starts (hil check's checks), each named
     try:
         docs, labels, durations = _check_points(sweep, points, out)
-    except ConfigError:
+    except BaseException:
         if fresh:  # nothing ran: the directory made for it goes (the same --out works again)
             shutil.rmtree(out, ignore_errors=True)
         raise
+    for name, row in list(rows.items()):
+        if row.get("scenario_sha256") != _digest(docs[name]):
+            del rows[name]
+    todo = [p for p in points if p.name not in rows]
     say = _Progress(len(points), len(points) - len(todo), quiet=args.quiet)
     manifest: dict[str, Any] = {
         "sweep_file": str(sweep.path.resolve()),
@@ -124,13 +127,23 @@ def run(args: argparse.Namespace) -> int:
     }
     _write_json(out / SWEEP_JSON, manifest)
     interrupted = False
+    refined_sides: set[str] = set()
     started = time.monotonic()
     engine = _Engine(args, out)
     try:
         engine.start()
+    except BaseException:  # no scheduler, no worker, a Ctrl-C: nothing ran
+        engine.close()
+        if fresh:
+            shutil.rmtree(out, ignore_errors=True)
+        raise
+    try:
         say.start(engine.describe())
 
+        tasks_text: dict[str, str] = dict(docs)
+
         def task(p: Point, doc: str, duration: float) -> dict[str, Any]:
+            tasks_text[p.name] = doc
             timeout = args.point_timeout or TIMEOUT_BASE_S + TIMEOUT_PER_SIM_S * duration
             return {
                 "name": p.name,
@@ -140,7 +153,7 @@ def run(args: argparse.Namespace) -> int:
             }
 
         def take(p: Point, result: Mapping[str, Any]) -> dict[str, Any]:
-            row = _row(p, result, labels, out)
+            row = _row(p, result, labels, out, tasks_text[p.name])
             rows[p.name] = row
             say.done(p, row)
             return row
@@ -148,7 +161,7 @@ def run(args: argparse.Namespace) -> int:
         for p, result in engine.map([(p, task(p, docs[p.name], durations[p.name])) for p in todo]):
             take(p, result)
         if args.refine:
-            refine_points = _refine(
+            refine_points, refined_sides = _refine(
                 sweep, rows, args, engine, task, take, start=len(points), out=out
             )
             manifest["refined"] = [
@@ -157,18 +170,23 @@ def run(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         interrupted = True
         print("\nhil sweep: interrupted: cancelling the points still running", file=sys.stderr)
-        engine.cancel()
+        try:
+            engine.cancel()
+        except KeyboardInterrupt:  # a second Ctrl-C: no more waiting, the outputs still go
+            print("hil sweep: interrupted again: closing at once", file=sys.stderr)
     finally:
-        engine.close()
+        try:
+            engine.close()
+        except KeyboardInterrupt:
+            print("hil sweep: interrupted while closing", file=sys.stderr)
         say.end()
     ordered = sorted(rows.values(), key=lambda r: (r.get("refined", False), r["point"]))
     axes_keys = [a.key for a in sweep.axes]
     margin_list = [
         m for a in sweep.axes if a.numeric for m in margins(ordered, a.key, sweep.nominal)
     ]
-    if args.refine:
-        for m in margin_list:
-            m.refined = m.axis == args.refine and m.first_fail is not None
+    for m in margin_list:
+        m.refined = m.axis == args.refine and m.side in refined_sides
     manifest["margins"] = [m.as_dict() for m in margin_list]
     manifest["interrupted"] = interrupted
     manifest["wall_s"] = time.monotonic() - started
@@ -279,6 +297,8 @@ def _prepare_out(
             p = by_name.get(f.parent.name)
             if p is not None and p.same({"axes": _axes_of(row), "seed": row.get("seed")}):
                 rows[p.name] = row
+        # a row of a point whose scenario has changed since (the scenario file edited) is not
+        # this sweep's: it runs again (checked once the points' scenarios are made, run())
     elif resume:
         raise ConfigError(f"--out {out}: --resume: nothing to resume there")
     out.mkdir(parents=True, exist_ok=True)
@@ -310,7 +330,7 @@ def _check_points(
     durations: dict[str, float] = {}
     labels: list[str] = []
     problems: list[str] = []
-    cache: dict[str, list[str]] = {}  # the same document is checked once (seeds)
+    cache: dict[str, list[str]] = {}  # the same document is checked once
     for p in points:
         values = ", ".join(f"{k}={v!r}" for k, v in p.values.items())
         try:
@@ -325,7 +345,7 @@ def _check_points(
         path = d / "scenario.toml"
         if not path.exists() or path.read_text(encoding="utf-8") != text:
             path.write_text(text, encoding="utf-8")
-        digest = hashlib.sha256(text.encode()).hexdigest()
+        digest = _digest(text)
         if digest not in cache:
             cache[digest] = check_scenario(path, mode="lockstep").problems
         if cache[digest]:
@@ -348,12 +368,20 @@ def _check_points(
     return docs, labels, durations
 
 
-def _row(p: Point, result: Mapping[str, Any], labels: list[str], out: Path) -> dict[str, Any]:
+def _digest(text: str) -> str:
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _row(
+    p: Point, result: Mapping[str, Any], labels: list[str], out: Path, scenario: str
+) -> dict[str, Any]:
     """The point's row, written to ``points/<name>/row.json`` (and the report, where its run
-    directory is on another machine)."""
+    directory is on another machine); ``scenario_sha256`` is its scenario text's, for
+    ``--resume``."""
     from hil.results.sweep import row_of
 
     row = row_of(p.values, p.seed, p.name, result, labels=labels, refined=p.refined)
+    row["scenario_sha256"] = _digest(scenario)
     d = out / POINTS_DIR / p.name
     d.mkdir(parents=True, exist_ok=True)
     report = result.get("report")
@@ -380,10 +408,11 @@ def _refine(
     *,
     start: int,
     out: Path,
-) -> list[Point]:
+) -> tuple[list[Point], set[str]]:
     """Bisection of ``--refine``'s axis on each side of the nominal value with a boundary
     (last passing a, first failing b): the midpoint runs (every seed), and replaces a or b by
-    whether it passed, until ``|b - a| <= --tolerance`` or ``--refine-runs`` steps."""
+    whether it passed, until ``|b - a| <= --tolerance`` or ``--refine-runs`` steps. Returns
+    the points run and the sides (``up``, ``down``) where a midpoint ran."""
     import tomli_w
 
     from hil.core.config import load_scenario
@@ -391,6 +420,7 @@ def _refine(
 
     axis = sweep.axis(args.refine)
     made: list[Point] = []
+    sides_run: set[str] = set()
     index = 0
     sides = [
         m for m in margins(list(rows.values()), axis.key, sweep.nominal) if m.first_fail is not None
@@ -417,6 +447,7 @@ def _refine(
                 duration = load_scenario(d / "scenario.toml").variants[0].control.duration_s
                 batch.append((p, task(p, doc, duration)))
                 made.append(p)
+                sides_run.add(side)
         if not batch:
             break
         passed: dict[Any, bool] = {}
@@ -428,7 +459,7 @@ def _refine(
             mid_values = [v for v in passed if min(ab) < v < max(ab)]
             for v in mid_values:
                 ab[0 if passed[v] else 1] = v
-    return made
+    return made, sides_run
 
 
 class _Engine:
@@ -447,6 +478,7 @@ class _Engine:
     def start(self) -> None:
         import logging
 
+        import dask
         from distributed import Client, Event, LocalCluster
 
         if self.args.scheduler:
@@ -461,6 +493,9 @@ class _Engine:
             # the workers ignore SIGINT (inherited, and Python leaves an ignored SIGINT alone):
             # a Ctrl-C at the terminal is the sweep's to handle, by cancelling the points
             before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+            # a point whose worker died is a row with its error, not a second run in the same
+            # directory beside the first one's remains (Dask retries it 3 times by default)
+            dask.config.set({"distributed.scheduler.allowed-failures": 0})
             try:
                 self.cluster = LocalCluster(
                     n_workers=n,
@@ -476,9 +511,10 @@ class _Engine:
         try:  # a cluster without workers would hold the points for ever
             self.client.wait_for_workers(1, timeout=WORKERS_TIMEOUT_S)
         except TimeoutError as err:
+            where = self.args.scheduler or "the embedded cluster"
             raise ConfigError(
-                f"--scheduler {self.args.scheduler}: no Dask worker joined the scheduler in "
-                f"{WORKERS_TIMEOUT_S:g} s (start one: dask worker {self.args.scheduler})"
+                f"--scheduler {where}: no Dask worker joined the scheduler in "
+                f"{WORKERS_TIMEOUT_S:g} s (start one: dask worker ADDRESS)"
             ) from err
         self.workers = len(self.client.scheduler_info().get("workers", {}))
         self.event = Event(self.event_name, client=self.client)

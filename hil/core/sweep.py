@@ -129,8 +129,8 @@ class Sweep:
 
     def points(self) -> list[Point]:
         """The grid (every combination, the first axis slowest), or ``samples`` random points
-        (each axis's value drawn uniformly from its values, numpy's PCG64 seeded by
-        ``sample_seed``; the nominal point first), each once per seed."""
+        of it (drawn without replacement, numpy's PCG64 seeded by ``sample_seed``; the nominal
+        point first), each once per seed."""
         if self.samples is None:
             combos = [
                 dict(zip([a.key for a in self.axes], vs, strict=True))
@@ -140,11 +140,23 @@ class Sweep:
             import numpy as np
 
             rng = np.random.Generator(np.random.PCG64(self.sample_seed))
-            combos = [self.nominal]
-            for _ in range(self.samples - 1):
-                combos.append(
-                    {a.key: a.values[int(rng.integers(len(a.values)))] for a in self.axes}
-                )
+            sizes = [len(a.values) for a in self.axes]
+            # grid indices 1.. without replacement (a lockstep point twice is the same run);
+            # index 0, every axis at its first value, is the nominal point
+            picked = [
+                0,
+                *(
+                    int(i) + 1
+                    for i in rng.choice(math.prod(sizes) - 1, self.samples - 1, replace=False)
+                ),
+            ]
+            combos = []
+            for flat in picked:
+                values = {}
+                for a, n in zip(reversed(self.axes), reversed(sizes), strict=True):
+                    flat, i = divmod(flat, n)
+                    values[a.key] = a.values[i]
+                combos.append({a.key: values[a.key] for a in self.axes})
         seeds: Sequence[int | None] = self.seeds or (None,)
         return [
             Point(i, values, seed)
@@ -218,8 +230,10 @@ def load_sweep(path: str | Path) -> Sweep:
         if k in fixed:
             raise err(name, f"is also in [set] (set.{_quote(k)}): a key is fixed or an axis")
         axes.append(Axis(k, _values(v, lambda msg, name=name: err(name, msg))))
-    n = math.prod(len(a.values) for a in axes) if samples is None else samples
-    n *= max(1, len(seeds))
+    grid = math.prod(len(a.values) for a in axes)
+    if samples is not None and samples > grid:
+        raise err("samples", f"(={samples}) is more than the grid's {grid} points: drop samples")
+    n = (grid if samples is None else samples) * max(1, len(seeds))
     if n > MAX_POINTS:
         raise err(
             "axes" if samples is None else "samples", f"makes {n} runs (at most {MAX_POINTS})"

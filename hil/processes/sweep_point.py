@@ -12,7 +12,8 @@ The ``hil run`` process joins the worker as its supervisor (``HIL_SUPERVISOR_PID
 :func:`hil.processes.supervisor.join_supervisor`): a worker that dies, however it dies, takes the
 run down with it (SIGTERM: the run stops and still writes its report), and the run's own three
 processes die with the run. The process is in a session of its own, so a Ctrl-C at the terminal
-reaches the sweep, which cancels its points (:data:`CANCEL`), not every run at once.
+reaches the sweep, which cancels its points (a ``distributed.Event`` each task polls), not every
+run at once.
 """
 
 from __future__ import annotations
@@ -77,6 +78,21 @@ def run_point(task: Mapping[str, Any], cancel_event: str | None = None) -> dict[
     ]
     env = {**os.environ, SUPERVISOR_ENV: str(os.getpid())}
     cancelled = _cancel_check(cancel_event)
+    if cancelled():  # queued when the sweep was interrupted: the run never starts
+        return {
+            "name": task["name"],
+            "report": None,
+            "exit_status": None,
+            "error": "cancelled before it started (the sweep was interrupted)",
+            "cancelled": True,
+            "run_dir": str(run_dir),
+            "host": socket.gethostname(),
+            "wall_s": time.monotonic() - started,
+            "log_tail": "",
+        }
+    # an earlier attempt's report (a cancelled point, --resume) must not pass for this run's:
+    # hil run --overwrite clears the directory only once it has read the scenario
+    (run_dir / "report.json").unlink(missing_ok=True)
     timeout_s = float(task["timeout_s"])
     error = None
     was_cancelled = False

@@ -224,7 +224,9 @@ def margins(
     (``up``, ``down``); a side without values has none."""
     by = passes_by_value(rows, axis, nominal)
     nom = nominal[axis]
-    nom_pass = by.get(_key(nom), (nom, False))[1]
+    if _key(nom) not in by:  # the nominal point did not run (an interrupted sweep): no margin
+        return []
+    nom_pass = by[_key(nom)][1]
     out = []
     for side, sign in (("up", 1), ("down", -1)):
         vals = sorted(

@@ -53,5 +53,5 @@ def test_a_missing_block_is_an_error() -> None:
 def test_the_readme_has_both_blocks() -> None:
     rf = _script()
     readme = (REPO / "README.md").read_text(encoding="utf-8")
-    for name in rf.TABLES:
+    for name in rf.TABLES + rf.SLOW_TABLES:
         assert rf._block(name).search(readme), name

@@ -258,6 +258,10 @@ def test_ctrl_c_cancels_the_running_points_leaves_no_process_and_resume_finishes
     assert "interrupted: cancelling the points still running" in stderr
     first = {r["point"]: r for r in _rows(out)}
     assert 1 <= len(first) < 6
+    # the points still queued never started (two workers: at most two runs were in flight)
+    started = {p.parent.name for p in out.glob("points/*/run")}
+    assert len(started) <= len(first) + 2
+    assert len(started) < 6
     md = (out / "sweep.md").read_text()
     assert f"**Interrupted**: {len(first)} of 6 points ran" in md
     # a cancelled point's run was stopped (SIGTERM), not killed: it still wrote its report (an
@@ -345,3 +349,19 @@ def test_a_failing_nominal_point_is_said_first_and_exits_3(tmp_path: Path) -> No
     assert "the nominal point fails" in stdout
     md = (out / "sweep.md").read_text().splitlines()
     assert md[2].startswith("**The nominal point fails** (p0000: rise_time_s_max")
+
+
+def test_resume_refuses_a_directory_of_another_sweep_text(tmp_path: Path) -> None:
+    from hil.commands.sweep import _prepare_out
+    from hil.core.errors import ConfigError
+    from hil.core.sweep import load_sweep
+
+    path = _sweep_file(tmp_path, 0.3)
+    sweep = load_sweep(path)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "sweep.json").write_text(json.dumps({"sweep_text": path.read_text() + "# edited\n"}))
+    with pytest.raises(ConfigError, match="made by another text of"):
+        _prepare_out(out, sweep, path.read_text(), sweep.points(), resume=True)
+    with pytest.raises(ConfigError, match="nothing to resume there"):
+        _prepare_out(tmp_path / "empty", sweep, path.read_text(), sweep.points(), resume=True)

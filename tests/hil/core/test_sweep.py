@@ -68,20 +68,28 @@ def test_the_grid_is_every_combination_once_per_seed_the_nominal_first(tmp_path:
     assert len({p.name for p in points}) == len(points)
 
 
-def test_samples_are_drawn_from_the_axes_values_reproducibly(tmp_path: Path) -> None:
-    body = 'samples = 12\nsample_seed = 3\n[axes]\n"control.rate_hz" = [1000.0, 500.0]\n'
-    body += '"controller.params.R" = [[1, 1, 1], [2, 2, 2], [5, 5, 5]]\n'
+def test_samples_are_distinct_points_of_the_grid_drawn_reproducibly(tmp_path: Path) -> None:
+    body = 'samples = 7\nsample_seed = 3\n[axes]\n"control.rate_hz" = [1000.0, 500.0, 250.0]\n'
+    body += '"controller.params.R" = [[1, 1, 1], [2, 2, 2], [5, 5, 5], [9, 9, 9]]\n'
     sweep = load_sweep(_sweep(tmp_path, body))
     points = sweep.points()
-    assert len(points) == 12
+    assert len(points) == 7
     assert points[0].values == sweep.nominal
+    grid = [
+        {"control.rate_hz": r, "controller.params.R": q}
+        for r in (1000.0, 500.0, 250.0)
+        for q in ([1, 1, 1], [2, 2, 2], [5, 5, 5], [9, 9, 9])
+    ]
+    keys = [repr(sorted(p.values.items())) for p in points]
+    assert len(set(keys)) == 7  # without replacement: no run twice
     for p in points:
-        assert p.values["control.rate_hz"] in (1000.0, 500.0)
-        assert p.values["controller.params.R"] in ([1, 1, 1], [2, 2, 2], [5, 5, 5])
+        assert dict(p.values) in grid
     again = load_sweep(_sweep(tmp_path, body)).points()
     assert [p.values for p in again] == [p.values for p in points]
     other = load_sweep(_sweep(tmp_path, body.replace("sample_seed = 3", "sample_seed = 4")))
     assert [p.values for p in other.points()] != [p.values for p in points]
+    with pytest.raises(ConfigError, match=r"samples: \(=13\) is more than the grid's 12"):
+        load_sweep(_sweep(tmp_path, body.replace("samples = 7", "samples = 13")))
 
 
 def test_a_point_is_the_variant_flattened_with_its_keys_and_seed(tmp_path: Path) -> None:
