@@ -130,7 +130,7 @@ def run_point(task: Mapping[str, Any], cancel_event: str | None = None) -> dict[
         elif report is None:
             error = f"hil run exited with status {rc} and wrote no report.json"
         elif report.get("outcome") != "ok":
-            error = report.get("error") or "the run failed (report.json: outcome failed)"
+            error = _one_line(report.get("error") or "the run failed (report.json: outcome failed)")
     return {
         "name": task["name"],
         "report": report,
@@ -142,6 +142,17 @@ def run_point(task: Mapping[str, Any], cancel_event: str | None = None) -> dict[
         "wall_s": time.monotonic() - started,
         "log_tail": tail,
     }
+
+
+def _one_line(error: str) -> str:
+    """A run's error for a row: its first line, with the process's last ERROR line where the
+    error quotes a log's tail (``controller exited with status 1:`` and warnings, tracebacks);
+    the whole text stays in the point's report.json."""
+    lines = [ln.strip() for ln in error.splitlines() if ln.strip()]
+    if len(lines) <= 1:
+        return error.strip()
+    said = [ln for ln in lines[1:] if " ERROR " in f" {ln} " or ln.startswith("ERROR")]
+    return f"{lines[0].rstrip(':')}: {(said or lines[-1:])[-1]}"
 
 
 def _cancel_check(name: str | None) -> Callable[[], bool]:
