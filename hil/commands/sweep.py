@@ -32,6 +32,7 @@ from typing import Any
 
 from hil.core.errors import ConfigError
 from hil.core.sweep import Point, Sweep, load_sweep, point_scenario
+from hil.results.rundir import write_json_atomic
 
 __all__ = ["register"]
 
@@ -125,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
         "seeds": list(sweep.seeds),
         "points": [{"name": p.name, "axes": dict(p.values), "seed": p.seed} for p in points],
     }
-    _write_json(out / SWEEP_JSON, manifest)
+    write_json_atomic(out / SWEEP_JSON, manifest)
     interrupted = False
     refined_sides: set[str] = set()
     started = time.monotonic()
@@ -190,7 +191,7 @@ def run(args: argparse.Namespace) -> int:
     manifest["margins"] = [m.as_dict() for m in margin_list]
     manifest["interrupted"] = interrupted
     manifest["wall_s"] = time.monotonic() - started
-    _write_json(out / SWEEP_JSON, manifest)
+    write_json_atomic(out / SWEEP_JSON, manifest)
     write_tables(out, ordered, axes_keys)
     header = [
         f"Sweep `{sweep.path}` of `{sweep.scenario}`"
@@ -386,16 +387,10 @@ def _row(
     d.mkdir(parents=True, exist_ok=True)
     report = result.get("report")
     if report is not None and not (Path(str(result.get("run_dir"))) / "report.json").exists():
-        _write_json(d / "report.json", report)
+        write_json_atomic(d / "report.json", report)
     if not result.get("cancelled"):  # a cancelled point is not done: --resume runs it again
-        _write_json(d / ROW_JSON, row)
+        write_json_atomic(d / ROW_JSON, row)
     return row
-
-
-def _write_json(path: Path, data: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1, default=str) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
 
 
 def _refine(
