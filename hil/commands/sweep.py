@@ -95,7 +95,7 @@ def register(sub: Any, name: str, help_text: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.results.sweep import margins, write_markdown, write_tables
+    from hil.results.sweep import margins, nominal_points, write_markdown, write_tables
 
     sweep = load_sweep(args.sweep)
     _check_args(args, sweep)
@@ -222,7 +222,7 @@ def run(args: argparse.Namespace) -> int:
         margin_list=margin_list,
         notes=notes,
     )
-    nominal_rows = [r for r in ordered if _is_nominal(r, sweep)]
+    nominal_rows = nominal_points(ordered, sweep.nominal)
     nominal_ok = bool(nominal_rows) and all(r.get("passed") for r in nominal_rows)
     print(f"hil sweep: {len(ordered)} runs in {out} (sweep.md, sweep.parquet, sweep.csv)")
     if nominal_rows and not nominal_ok:
@@ -232,13 +232,6 @@ def run(args: argparse.Namespace) -> int:
     if interrupted:
         return 130
     return 0 if nominal_ok else 3
-
-
-def _is_nominal(row: Mapping[str, Any], sweep: Sweep) -> bool:
-    return not row.get("refined") and all(
-        json.dumps(row.get(f"axis.{k}"), sort_keys=True) == json.dumps(v, sort_keys=True)
-        for k, v in sweep.nominal.items()
-    )
 
 
 def _check_args(args: argparse.Namespace, sweep: Sweep) -> None:

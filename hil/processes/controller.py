@@ -784,12 +784,13 @@ class ControllerProcess:
         rated torque and clamped to its 0x6072; returns when the last was sent (monotonic s)."""
         torque, nm_pm, limits, permille = out.torque, s.nm_pm, s.limits, s.permille
         for i in range(len(permille)):
-            if not math.isfinite(torque[i]):  # the finally of run() stops the drives
+            try:  # no check per drive per cycle: round() itself refuses NaN and inf
+                pm = round(torque[i] / nm_pm[i])
+            except (ValueError, OverflowError):  # the finally of run() stops the drives
                 raise ControlError(
                     f"cycle {self.cycles_done}: the law's torque command for drive "
                     f"{self.ids.drives[i]} is {torque[i]} (not finite): the loop diverged"
-                )
-            pm = round(torque[i] / nm_pm[i])
+                ) from None
             permille[i] = max(-limits[i], min(limits[i], pm))
         if s.controlwords is None:
             self._send_rpdos(s.controlword, permille)

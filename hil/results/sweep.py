@@ -164,6 +164,19 @@ def on_line(
     return [r for r in rows if all(_key(r.get(f"axis.{k}")) == v for k, v in others.items())]
 
 
+def nominal_points(
+    rows: Sequence[Mapping[str, Any]], nominal: Mapping[str, Any]
+) -> list[Mapping[str, Any]]:
+    """The rows of the nominal point (every axis at its nominal value; one per seed), not a
+    refinement's."""
+    want = {k: _key(v) for k, v in nominal.items()}
+    return [
+        r
+        for r in rows
+        if not r.get("refined") and all(_key(r.get(f"axis.{k}")) == v for k, v in want.items())
+    ]
+
+
 def passes_by_value(
     rows: Sequence[Mapping[str, Any]], axis: str, nominal: Mapping[str, Any]
 ) -> dict[str, tuple[Any, bool]]:
@@ -377,10 +390,7 @@ def write_markdown(
     except Exception as err:  # the tables and the margins stand without the plots
         plot_error = f"{type(err).__name__}: {err}"
     lines = [f"# {title}", ""]
-    nominal_rows = on_line(rows, axes[0].key, nominal) if axes else []
-    nominal_rows = [
-        r for r in nominal_rows if _key(r.get(f"axis.{axes[0].key}")) == _key(nominal[axes[0].key])
-    ]
+    nominal_rows = nominal_points(rows, nominal)
     if not nominal_rows:
         lines += ["**The nominal point did not run.**", ""]
     elif not all(r.get("passed") for r in nominal_rows):
