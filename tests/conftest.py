@@ -3,6 +3,9 @@
 ``no_leaked_processes`` (autouse) fails a test that leaves a child process of the test runner
 behind: every test that starts an emulator, a controller or a recorder must stop it.
 
+``offline_cache_of_the_session`` (autouse, session): ``HIL_CACHE_DIR`` in a folder of the
+session, so the suite neither reads nor fills the user's offline cache.
+
 ``canopen_timeouts_follow_the_machine`` (autouse, session): canopen's waits for an answer (the SDO
 answer, 0.3 s; BaseNode402's state and mode changes, 0.2-0.8 s) stretched by
 :func:`hil.testing.timeout_scale`, so that a canopen master of a test waits on a slow machine
@@ -86,6 +89,19 @@ def canopen_timeouts_follow_the_machine() -> Iterator[None]:
     yield
     for cls, name, default in defaults:
         setattr(cls, name, default)
+
+
+@pytest.fixture(autouse=True, scope="session")
+def offline_cache_of_the_session(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
+    """The offline cache (:mod:`hil.processes.offline_cache`) of every ``hil run`` of the suite
+    in a folder of the session, never the user's own (the processes inherit the variable)."""
+    before = os.environ.get("HIL_CACHE_DIR")
+    os.environ["HIL_CACHE_DIR"] = str(tmp_path_factory.mktemp("hil_cache"))
+    yield
+    if before is None:
+        os.environ.pop("HIL_CACHE_DIR", None)
+    else:
+        os.environ["HIL_CACHE_DIR"] = before
 
 
 @pytest.fixture(autouse=True)

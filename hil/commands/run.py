@@ -65,6 +65,12 @@ def register(sub: Any, name: str, help_text: str) -> None:
         "--no-offline", action="store_true", help="skip the offline run beside the bus run"
     )
     p.add_argument(
+        "--no-offline-cache",
+        action="store_true",
+        help="run the offline run even where the offline cache holds its results for this "
+        "variant and this code (and do not keep them there)",
+    )
+    p.add_argument(
         "--no-recording", action="store_true", help="write no rerun recording (.rrd files)"
     )
     p.add_argument(
@@ -246,6 +252,7 @@ def run(args: argparse.Namespace) -> int:
     import dataclasses
 
     from hil.core.config import default_scenario_path
+    from hil.processes import offline_cache as cache
     from hil.processes.offline import simulate
     from hil.processes.supervisor import Supervisor
     from hil.results.report import build_report
@@ -305,15 +312,21 @@ def run(args: argparse.Namespace) -> int:
     plant = build_plant(variant.plant)
     _check_fault_targets(variant, plant)
     t_offline = time.monotonic()
+    offline_cache: dict[str, Any] | None = None
     if not args.no_offline:  # the offline run is fault-free (the plan is the emulator's)
-        offline, runs = simulate(
-            dataclasses.replace(scenario, variants=(dataclasses.replace(variant, faults=()),)),
-            plants={variant.name: plant},
-        )
-        write_json(out / OFFLINE_REPORT, offline)
-        run = runs[variant.name]
-        run.trace.save(out / OFFLINE_TRACE)
-        run.reference.save(out / OFFLINE_REFERENCE)
+        alone = dataclasses.replace(scenario, variants=(dataclasses.replace(variant, faults=()),))
+        key = None if args.no_offline_cache else cache.offline_key(alone)
+        run = _cached_offline(key, out, plant) if key is not None else None
+        if run is None:
+            offline, runs = simulate(alone, plants={variant.name: plant})
+            write_json(out / OFFLINE_REPORT, offline)
+            run = runs[variant.name]
+            run.trace.save(out / OFFLINE_TRACE)
+            run.reference.save(out / OFFLINE_REFERENCE)
+            stored = key is not None and cache.store(key, out)
+            offline_cache = {"key": key, "hit": False, "stored": stored}
+        else:
+            offline_cache = {"key": key, "hit": True, "from": str(cache.cache_dir() / str(key))}
         if rid is not None:
             _record_offline(
                 out / recording_file("offline"),
@@ -342,7 +355,7 @@ def run(args: argparse.Namespace) -> int:
     sup = Supervisor(
         *plan.children(),
         run_json=out / RUN_JSON,
-        described={**plan.describe(), "offline_s": offline_s},
+        described={**plan.describe(), "offline_s": offline_s, "offline_cache": offline_cache},
         progress_file=out / PROGRESS,
         progress=not args.quiet and sys.stderr.isatty(),
         stalls=_stalls(variant, out),
@@ -526,6 +539,28 @@ def _prepare_out(out: Path, *, overwrite: bool) -> None:
                 f"{', ...' if len(foreign) > 5 else ''}); --overwrite clears only a run's files"
             )
     out.mkdir(parents=True, exist_ok=True)
+
+
+def _cached_offline(key: str, out: Path, plant: Any) -> Any | None:
+    """The offline run's files from the offline cache (:mod:`hil.processes.offline_cache`) into
+    ``out``, and what the recording needs of them (None: no entry, or one that does not read:
+    the offline run runs)."""
+    import types
+
+    from hil.processes import offline_cache as cache
+    from hil.results.references import LawReference
+    from hil.results.rundir import OFFLINE_REFERENCE, OFFLINE_TRACE, load_trace
+
+    if not cache.fetch(key, out):
+        return None
+    trace = load_trace(out / OFFLINE_TRACE)
+    reference = LawReference.load(out / OFFLINE_REFERENCE)
+    if trace is None or reference is None:  # an entry cut short (a full disk): run it again
+        for name in cache.CACHED_FILES:
+            (out / name).unlink(missing_ok=True)
+        cache.discard(key)
+        return None
+    return types.SimpleNamespace(plant=plant, trace=trace, reference=reference)
 
 
 def _record_offline(

@@ -24,7 +24,9 @@ sets the step responses of all variants of an offline run side by side.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+import contextlib
+import os
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -123,10 +125,71 @@ def _grid(n: int) -> tuple[int, int]:
     return (n, 1) if n <= 3 else ((n + 1) // 2, 2)
 
 
+#: figures drawn and not saved yet (:func:`_rendering`: saved together, in parallel)
+_PENDING: list[list[tuple[Figure, Path]]] = []
+
+
 def _save(fig: Figure, path: Path, title: str) -> None:
-    """``title``: the plot's caption, then (on a second line) the run."""
+    """``title``: the plot's caption, then (on a second line) the run. Inside
+    :func:`_rendering` the figure is saved when that ends."""
     fig.suptitle(title, fontsize=10.5)
+    if _PENDING:
+        _PENDING[-1].append((fig, path))
+        return
     fig.savefig(path, dpi=DPI)
+
+
+@contextlib.contextmanager
+def _rendering(workers: int | None = None) -> Iterator[None]:
+    """Save the figures :func:`_save` gets inside it at its end, shared out among ``workers``
+    processes (default: the CPUs this process may run on, at most 2).
+
+    Drawing a figure (``savefig``: ticks, text, lines rasterised by Agg) is most of a plot's
+    time and holds the GIL, so threads would not help: the figures are shared out between this
+    process and forked children, each saving its share (the heaviest first, by axes). A child
+    that fails leaves its share to this process, which saves it again (its error, if any, is
+    then raised here): no plot is lost to a child. Without ``os.fork`` (or one CPU), the figures
+    are saved here one after the other."""
+    _PENDING.append([])
+    try:
+        yield
+    finally:
+        jobs = _PENDING.pop()
+    if workers is None:
+        workers = min(2, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
+    shares = _shares(jobs, workers if hasattr(os, "fork") else 1)
+    children: list[tuple[int, list[tuple[Figure, Path]]]] = []
+    for share in shares[1:]:
+        pid = os.fork()
+        if pid == 0:  # pragma: no cover - the child's exit status is what the parent sees
+            status = 1
+            try:
+                for fig, path in share:
+                    fig.savefig(path, dpi=DPI)
+                status = 0
+            finally:
+                os._exit(status)
+        children.append((pid, share))
+    for fig, path in shares[0] if shares else []:
+        fig.savefig(path, dpi=DPI)
+    for pid, share in children:
+        _, status = os.waitpid(pid, 0)
+        if os.waitstatus_to_exitcode(status) != 0:
+            for fig, path in share:
+                fig.savefig(path, dpi=DPI)
+
+
+def _shares(jobs: list[tuple[Figure, Path]], n: int) -> list[list[tuple[Figure, Path]]]:
+    """``jobs`` in ``n`` shares of about equal drawing time (its axes: ticks and their labels
+    are most of it), the largest first, each to the share with the least so far."""
+    n = max(1, min(n, len(jobs)))
+    shares: list[list[tuple[Figure, Path]]] = [[] for _ in range(n)]
+    load = [0] * n
+    for job in sorted(jobs, key=lambda j: -len(j[0].axes)):
+        i = load.index(min(load))
+        shares[i].append(job)
+        load[i] += len(job[0].axes)
+    return [s for s in shares if s]
 
 
 def _finite(v: FloatArray | None) -> bool:
@@ -511,11 +574,41 @@ def run_plots(
         The fault plan's windows (start s, end s or None: to the end, kind), shaded on every
         plot over time.
 
+    The figures are saved at the end, shared out among two processes where the machine has
+    two CPUs (:func:`_rendering`).
+
     Returns
     -------
     list of Plot
         In the order a report shows them.
     """
+    with _rendering():
+        return _draw_run_plots(
+            out_dir,
+            variant,
+            spec,
+            run,
+            title=title,
+            plant=plant,
+            law=law,
+            offline=offline,
+            fault_windows=fault_windows,
+        )
+
+
+def _draw_run_plots(
+    out_dir: Path,
+    variant: Variant,
+    spec: Mapping[str, float],
+    run: RunData,
+    *,
+    title: str,
+    plant: CoupledPlant,
+    law: LawReference | None = None,
+    offline: RunData | None = None,
+    fault_windows: Windows = (),
+) -> list[Plot]:
+    """:func:`run_plots`: the figures drawn (and saved, or handed to :func:`_rendering`)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     mech = plant.mechanism
     names = list(mech.joint_names)
