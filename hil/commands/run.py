@@ -12,12 +12,16 @@ specification passed, 1 when the run failed, 3 when it ran but a target failed.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import functools
 import importlib
 import json
+import os
 import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -253,7 +257,6 @@ def run(args: argparse.Namespace) -> int:
 
     from hil.core.config import default_scenario_path
     from hil.processes import offline_cache as cache
-    from hil.processes.offline import simulate
     from hil.processes.supervisor import Supervisor
     from hil.results.report import build_report
     from hil.results.rundir import (
@@ -299,7 +302,7 @@ def run(args: argparse.Namespace) -> int:
     rid = None
     viewer_url = None
     if not args.no_recording:
-        from hil.results.rerun_recording import recording_id
+        from hil.results.rundir import recording_id  # (rerun itself loads later, where needed)
 
         rid = recording_id(scenario.name, variant.name, args.mode)
         if args.viewer_url:
@@ -313,11 +316,15 @@ def run(args: argparse.Namespace) -> int:
     _check_fault_targets(variant, plant)
     t_offline = time.monotonic()
     offline_cache: dict[str, Any] | None = None
+    #: the offline run's part of the recording, where it is written while the bus run goes
+    record_offline: Callable[[], None] | None = None
     if not args.no_offline:  # the offline run is fault-free (the plan is the emulator's)
         alone = dataclasses.replace(scenario, variants=(dataclasses.replace(variant, faults=()),))
         key = None if args.no_offline_cache else cache.offline_key(alone)
         run = _cached_offline(key, out, plant) if key is not None else None
         if run is None:
+            from hil.processes.offline import simulate
+
             offline, runs = simulate(alone, plants={variant.name: plant})
             write_json(out / OFFLINE_REPORT, offline)
             run = runs[variant.name]
@@ -328,15 +335,20 @@ def run(args: argparse.Namespace) -> int:
         else:
             offline_cache = {"key": key, "hit": True, "from": str(cache.cache_dir() / str(key))}
         if rid is not None:
-            _record_offline(
+            recorded = run
+            record_offline = functools.partial(
+                _record_offline,
                 out / recording_file("offline"),
                 scenario.name,
                 variant,
-                run,
+                recorded,
                 mode=args.mode,
                 rid=rid,
                 viewer_url=viewer_url,
             )
+            if args.mode == "realtime":  # its processes keep the machine to themselves
+                record_offline()
+                record_offline = None
     offline_s = time.monotonic() - t_offline if not args.no_offline else None
     plan = RunPlan(
         scenario=scenario.path if args.scenario else default_scenario_path(args.default_scenario),
@@ -360,11 +372,18 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.quiet and sys.stderr.isatty(),
         stalls=_stalls(variant, out),
     )
-    # the report's plotting modules load while the run goes (this process only watches it), so
-    # that the report is out sooner after the run ends (nothing to load without plots)
+    # while the run goes (this process only watches it): the report's modules load, so that the
+    # report is out sooner after the run ends, and a lockstep run's offline recording is written
+    # (its processes leave part of a CPU idle: a cycle is a ping-pong between two of them); in a
+    # thread of the lowest priority, which gives way to the run's processes
+    warm_errors: list[str] = []
     warm = threading.Thread(
-        target=importlib.import_module,
-        args=("hil.results.plots" if args.plots != "none" else "hil.results.report",),
+        target=_meanwhile,
+        args=(
+            "hil.results.plots" if args.plots != "none" else "hil.results.report",
+            record_offline,
+            warm_errors,
+        ),
         daemon=True,
     )
     warm.start()
@@ -404,6 +423,9 @@ def run(args: argparse.Namespace) -> int:
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+    if warm_errors:  # the offline recording: said, as a file the report could not write
+        said = [report["not_written"]] if report.get("not_written") else []
+        report["not_written"] = "; ".join([*said, *warm_errors])
     report["run_dir"] = str(out)
     if args.junit is not None:
         from hil.results.junit import write_junit
@@ -539,6 +561,21 @@ def _prepare_out(out: Path, *, overwrite: bool) -> None:
                 f"{', ...' if len(foreign) > 5 else ''}); --overwrite clears only a run's files"
             )
     out.mkdir(parents=True, exist_ok=True)
+
+
+def _meanwhile(module: str, record_offline: Callable[[], None] | None, errors: list[str]) -> None:
+    """What ``hil run`` does while its processes run: load ``module`` (the report's), then write
+    the offline recording (``record_offline``); at the lowest priority (``nice`` 19 for this
+    thread alone: Linux keeps a nice value per thread). What fails of the recording goes to
+    ``errors``, said in the report."""
+    with contextlib.suppress(OSError, AttributeError):
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
+    importlib.import_module(module)
+    if record_offline is not None:
+        try:
+            record_offline()
+        except Exception as err:  # a full disk, a viewer gone: the run's report still comes
+            errors.append(f"offline recording: {type(err).__name__}: {err}")
 
 
 def _cached_offline(key: str, out: Path, plant: Any) -> Any | None:

@@ -52,7 +52,6 @@ import sys
 import threading
 import time
 import urllib.parse
-import uuid
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -66,6 +65,7 @@ from hil.core.config import Variant
 from hil.core.errors import ProtocolError
 from hil.results.drawing import bounds, drawing
 from hil.results.references import LawReference
+from hil.results.rundir import recording_id, recording_name  # here too: this module's API
 from plant_emulator.mechanisms.base import FloatArray, Mechanism
 from plant_emulator.plant import CoupledPlant
 
@@ -129,17 +129,6 @@ def application_id(scenario: str) -> str:
     Letters, digits, ``_`` and ``-`` only (rerun renames other ids, with a warning).
     """
     return "can_hil_bench_" + re.sub(r"[^A-Za-z0-9_-]", "_", scenario)
-
-
-def recording_id(scenario: str, variant: str, mode: str, *, when: float | None = None) -> str:
-    """A new recording id for one run: readable and unique, e.g.
-    ``motor_step.fuzzy_pid.lockstep.20250101T120000.1a2b3c4d``."""
-    stamp = time.strftime("%Y%m%dT%H%M%S", time.localtime(when))
-    return f"{scenario}.{variant}.{mode}.{stamp}.{uuid.uuid4().hex[:8]}"
-
-
-def recording_name(scenario: str, variant: str, mode: str) -> str:
-    return f"{scenario} / {variant} ({mode})"
 
 
 def open_recording(

@@ -33,6 +33,8 @@ import fnmatch
 import json
 import os
 import shutil
+import time
+import uuid
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -71,6 +73,8 @@ __all__ = [
     "process_log",
     "ready_file",
     "recording_file",
+    "recording_id",
+    "recording_name",
     "reference_file",
     "reference_path",
     "rows_path",
@@ -350,3 +354,14 @@ def write_json_atomic(path: Path, content: dict[str, Any]) -> None:
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     tmp.write_text(json.dumps(content, indent=2) + "\n")
     os.replace(tmp, path)
+
+
+def recording_id(scenario: str, variant: str, mode: str, *, when: float | None = None) -> str:
+    """A new recording id for one run: readable and unique, e.g.
+    ``motor_step.fuzzy_pid.lockstep.20250101T120000.1a2b3c4d``."""
+    stamp = time.strftime("%Y%m%dT%H%M%S", time.localtime(when))
+    return f"{scenario}.{variant}.{mode}.{stamp}.{uuid.uuid4().hex[:8]}"
+
+
+def recording_name(scenario: str, variant: str, mode: str) -> str:
+    return f"{scenario} / {variant} ({mode})"

@@ -281,3 +281,26 @@ def test_killed_emulator_ends_the_run_with_a_report(tmp_path: Path) -> None:
         n = sum(1 for _ in reader)
     assert n == report["frames_logged"] > 0
     assert (out / "report.md").exists()
+
+
+def test_what_runs_beside_the_processes_gives_way_and_says_what_failed() -> None:
+    """``hil run``'s thread beside its processes (the report's modules, a lockstep run's offline
+    recording) runs at nice 19, and a recording that fails is said (in the report's
+    ``not_written``), not raised past the run's report."""
+    import threading
+
+    from hil.commands.run import _meanwhile
+
+    seen: dict[str, int] = {}
+
+    def record() -> None:
+        seen["nice"] = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+        raise OSError(28, "No space left on device")
+
+    errors: list[str] = []
+    t = threading.Thread(target=_meanwhile, args=("json", record, errors))
+    t.start()
+    t.join()
+    assert seen["nice"] == 19
+    assert errors == ["offline recording: OSError: [Errno 28] No space left on device"]
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) != 19  # this thread not
