@@ -27,11 +27,7 @@ REPO = Path(__file__).resolve().parent.parent
 PLANTS = {
     "shaft (motor_step)": REPO / "scenarios" / "motor_step.toml",
     "gymnast (gymnast_case1, ideal)": REPO / "scenarios" / "gymnast_case1.toml",
-    "excavator (3 servo drives)": REPO
-    / "tests"
-    / "plant_emulator"
-    / "data"
-    / "excavator_step.toml",
+    "excavator (3 servo drives)": REPO / "scenarios" / "excavator_step.toml",
 }
 NUMBER = 50
 REPEAT = 9

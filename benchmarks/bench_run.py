@@ -7,7 +7,10 @@ Prints figures.
    outputs (the offline run, the plots, frames.blf, the .rrd files), command to exit (target
    <= 8 s, aim 5), and the report's ``phases_s`` (where that time went); the lockstep loop's
    factor for that run and for its servo_coupled variant (target >= 4x real time, aim 8x), and
-   for the motor step ``--duration 5`` (target >= 6x); the recorder's lost frames.
+   for the motor step ``--duration 5`` (target >= 6x); the recorder's lost frames. A first run,
+   not counted, warms the caches (numba's, the offline cache, the page cache); one more with
+   ``--no-offline-cache`` gives the command's time where the offline run runs again.
+   ``readme_figures.py --only speed --write`` puts these figures in the README.
    ``--memory``: a 600 s lockstep gymnast run, the largest peak resident set of its processes
    (target < 1 GiB; ``getrusage(RUSAGE_CHILDREN)``: the largest descendant waited for);
 
@@ -95,11 +98,20 @@ def _lost(report: dict[str, Any]) -> int:
     return max(int(rec.get("kernel_drops") or 0), int(rec.get("sequence_gaps") or 0))
 
 
-def end_to_end(tmp: Path, repeats: int, memory: bool) -> None:
-    print("0. end to end, gymnast Case 1 --duration 10, default outputs (command to exit)")
+#: issue 17's targets: the command's wall time (s, at most) and each loop's factor (at least)
+E2E_TARGET_S = 8.0
+LOOP_TARGETS = {"gymnast_case1": 4.0, "servo_coupled": 4.0, "motor_step": 6.0}
+
+
+def measure_end_to_end(tmp: Path, repeats: int) -> dict[str, Any]:
+    """Section 0's figures: the command's wall times, the phases, the three loops' factors (each
+    a list, run by run, side by side), the frames the recorder lost; and one run with
+    ``--no-offline-cache`` (the offline run run again). A first run, not counted, warms the
+    caches (the numba cache, the offline cache, the page cache): the issue's "warm caches"."""
+    timed("gymnast_case1.toml", tmp / "warm", "--duration", "10")
     walls: list[float] = []
     phases: dict[str, list[float]] = {}
-    loops: dict[str, list[float]] = {"gymnast_case1": [], "servo_coupled": [], "motor_step": []}
+    loops: dict[str, list[float]] = {k: [] for k in LOOP_TARGETS}
     lost = 0
     for i in range(repeats):  # the three side by side, run by run
         r, took = timed("gymnast_case1.toml", tmp / f"e2e{i}", "--duration", "10")
@@ -120,13 +132,38 @@ def end_to_end(tmp: Path, repeats: int, memory: bool) -> None:
         r, _ = timed("motor_step.toml", tmp / f"e2e_motor{i}", "--duration", "5")
         loops["motor_step"].append(r["realtime_factor"])
         lost += _lost(r)
-    print(f"   hil run, command to exit: median {_median(walls)} s  (target <= 8, aim 5)")
-    for k, v in phases.items():
+    r, cold = timed(
+        "gymnast_case1.toml", tmp / "e2e_cold", "--duration", "10", "--no-offline-cache"
+    )
+    return {
+        "walls": walls,
+        "phases": phases,
+        "loops": loops,
+        "lost": lost,
+        "cold_wall": cold,
+        "cold_offline": r.get("phases_s", {}).get("offline"),
+    }
+
+
+def end_to_end(tmp: Path, repeats: int, memory: bool) -> None:
+    print("0. end to end, gymnast Case 1 --duration 10, default outputs (command to exit)")
+    f = measure_end_to_end(tmp, repeats)
+    print(
+        f"   hil run, command to exit: median {_median(f['walls'])} s  "
+        f"(target <= {E2E_TARGET_S:g}, aim 5)"
+    )
+    for k, v in f["phases"].items():
         print(f"     {k:14s} {_median(v)} s")
-    targets = {"gymnast_case1": 4.0, "servo_coupled": 4.0, "motor_step": 6.0}
-    for k, v in loops.items():
-        print(f"   loop factor {k:14s} median {_median(v)} x real time  (target >= {targets[k]:g})")
-    print(f"   frames the recorder lost, all runs: {lost}")
+    print(
+        f"   with --no-offline-cache (the offline run run again): {f['cold_wall']:.2f} s, of "
+        f"which offline {f['cold_offline']:.2f} s"
+    )
+    for k, v in f["loops"].items():
+        print(
+            f"   loop factor {k:14s} median {_median(v)} x real time  "
+            f"(target >= {LOOP_TARGETS[k]:g})"
+        )
+    print(f"   frames the recorder lost, all runs: {f['lost']}")
     if memory:
         import resource
 

@@ -14,10 +14,14 @@ realtime figures depend on the machine: they come from ``benchmarks/bench_run.py
 written or checked here.
 
     python benchmarks/readme_figures.py --only sweeps --write   # the shipped sweeps' margins
+    python benchmarks/readme_figures.py --only speed --write    # bench_run.py's end to end
 
 The sweeps table (the margins of ``sweeps/*.toml``, by ``hil sweep``; lockstep, so the same on
 every machine) takes minutes of runs: it is written and checked only when named with ``--only
-sweeps``, never by a bare ``--check`` (CI's). ``--write`` also copies the gymnast delay sweep's
+sweeps``, never by a bare ``--check`` (CI's). So is the speed table (``--only speed``): section 0 of
+``benchmarks/bench_run.py`` (a 10 s gymnast run end to end, its phases, the lockstep loops'
+factors; medians of three), with the machine it ran on: its figures are that machine's, written
+by this script, never typed. ``--write`` also copies the gymnast delay sweep's
 plot of every figure against the delay (the staircase) to docs/sweep_gymnast_delay.png.
 """
 
@@ -45,7 +49,7 @@ README = REPO / "README.md"
 SCENARIOS = REPO / "scenarios"
 TABLES = ("offline", "lockstep")
 #: written and checked only when named (``--only sweeps``): minutes of runs, not for CI
-SLOW_TABLES = ("sweeps",)
+SLOW_TABLES = ("sweeps", "speed")
 SWEEPS = REPO / "sweeps"
 #: the shipped sweeps, and the ``hil sweep`` arguments of each beyond --out
 SHIPPED_SWEEPS = {
@@ -401,6 +405,69 @@ def sweeps_table(keep: Path | None = None) -> str:
     return _markdown(("sweep", "axis", "nominal", "passes up to", "first failing", "note"), rows)
 
 
+def speed_table() -> str:
+    """Section 0 of ``benchmarks/bench_run.py`` (medians of three, warm caches) as a table, and the
+    machine, commit and day it was measured on."""
+    import importlib.util
+    import os
+    import platform
+    import statistics
+    import time
+
+    spec = importlib.util.spec_from_file_location("bench_run", REPO / "benchmarks" / "bench_run.py")
+    assert spec is not None
+    assert spec.loader is not None
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    with tempfile.TemporaryDirectory(prefix="readme-speed-") as tmp:
+        f = bench.measure_end_to_end(Path(tmp), 3)
+    med = statistics.median
+    rows = [
+        (
+            "`hil run scenarios/gymnast_case1.toml --duration 10`, command to exit",
+            f"{med(f['walls']):.1f} s",
+            f"≤ {bench.E2E_TARGET_S:g} s",
+        )
+    ]
+    rows += [
+        (f"… of which {k.replace('_', '-')}", f"{med(v):.2f} s", "") for k, v in f["phases"].items()
+    ]
+    rows.append(
+        (
+            "the same with `--no-offline-cache` (the offline run run again), one run",
+            f"{f['cold_wall']:.1f} s (offline {f['cold_offline']:.2f} s)",
+            "",
+        )
+    )
+    names = {
+        "gymnast_case1": "lockstep loop, gymnast Case 1 (ideal drives)",
+        "servo_coupled": "lockstep loop, gymnast `servo_coupled`",
+        "motor_step": "lockstep loop, motor step `--duration 5`",
+    }
+    rows += [
+        (names[k], f"{med(v):.2f}x real time", f"≥ {bench.LOOP_TARGETS[k]:g}x")
+        for k, v in f["loops"].items()
+    ]
+    rows.append(("frames the recorder lost, all runs", str(f["lost"]), "0"))
+    cpu = next(
+        (
+            line.split(":", 1)[1].strip()
+            for line in Path("/proc/cpuinfo").read_text().splitlines()
+            if line.startswith("model name")
+        ),
+        platform.processor() or "?",
+    )
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=REPO
+    ).stdout.strip()
+    where = (
+        f"Measured on {len(os.sched_getaffinity(0))} CPUs ({cpu}), Python "
+        f"{platform.python_version()}, commit {commit or '?'}, {time.strftime('%Y-%m-%d')}: "
+        "medians of three runs, after one that warms the caches."
+    )
+    return _markdown(("figure", "measured", "target (issue 17)"), rows) + "\n\n" + where
+
+
 def _markdown(header: tuple[str, ...], rows: Sequence[tuple[str, ...]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "| " + " | ".join("---" for _ in header) + " |"]
     lines += ["| " + " | ".join(row) + " |" for row in rows]
@@ -432,13 +499,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--only",
         choices=TABLES + SLOW_TABLES,
-        help="just this table (sweeps: the shipped sweeps' margins, minutes of runs, only so)",
+        help="just this table (sweeps: the shipped sweeps' margins; speed: bench_run.py's end to "
+        "end on this machine; minutes of runs, only so)",
     )
     args = p.parse_args(argv)
     makers = {
         "offline": offline_table,
         "lockstep": lockstep_table,
         "sweeps": lambda: sweeps_table(STAIRCASE_PNG if args.write else None),
+        "speed": speed_table,
     }
     names = [args.only] if args.only else list(TABLES)
     tables = {name: makers[name]() for name in names}

@@ -328,8 +328,8 @@ class _Recording:
         r = proc.records
         self.log: ControllerLog | None = None
 
-        def send_new() -> None:  # the loop appends ``missing`` last: rows below its length exist
-            b = len(r.missing)
+        def send_new() -> None:  # the records' rows below their length exist in every column
+            b = len(r)
             if self.log is None:
                 if b == 0 or proc.controller is None:
                     return
@@ -340,16 +340,17 @@ class _Recording:
             a = self.log.sent
             if b <= a:
                 return
-            timing = {name: np.array(getattr(r, name)[a:b]) for name in TIMING}
-            timing["deadline_miss"] = np.array(r.deadline_miss[a:b], dtype=float)
-            timing["missing_frames"] = np.array(r.missing[a:b], dtype=float)
+            c = r.columns(a, b)
+            timing = {name: c[name] for name in TIMING}
+            timing["deadline_miss"] = c["deadline_miss"].astype(float)
+            timing["missing_frames"] = c["missing"].astype(float)
             self.log.send(
-                np.array(r.position[a:b]),
-                np.array(r.velocity[a:b]),
-                np.array(r.velocity_fd[a:b]),
-                np.array(r.torque_cmd[a:b]),
-                np.array(r.torque_meas[a:b]),
-                statusword=np.array(r.states[a:b]),
+                c["position"],
+                c["velocity"],
+                c["velocity_fd"],
+                c["torque_cmd"],
+                c["torque_meas"],
+                statusword=c["statusword"],
                 timing=timing,
                 law=LawReference.of(proc.controller, np.arange(a, b) * proc.period, tip_path=False),
             )

@@ -180,7 +180,7 @@ def run(args: argparse.Namespace) -> int:
             log.info(
                 "stopped: %d cycles from t = 0, %d truth rows, physics at %.0f %% of real time",
                 emu.sync_count,
-                len(emu.truth.t),
+                len(emu.truth),
                 100 * emu.physics_load,
             )
             if args.truth:
@@ -215,7 +215,6 @@ class _Recording:
     (see :mod:`hil.results.rerun_recording`)."""
 
     def __init__(self, args: argparse.Namespace, scenario: str, variant: Any, emu: Any) -> None:
-        import numpy as np
 
         from hil.results.rerun_recording import (
             BatchSender,
@@ -232,11 +231,11 @@ class _Recording:
         )
         truth = emu.truth
 
-        def send_new() -> None:  # the emulator appends t, x, tau in that order: tau is last
-            a, b = self.log.sent, len(truth.tau)
+        def send_new() -> None:  # the truth's rows below its length exist in every column
+            a, b = self.log.sent, len(truth)
             if b > a:
-                x = np.array(truth.x[a:b])
-                self.log.send(x[:, :n], x[:, n : 2 * n], x[:, 2 * n :], np.array(truth.tau[a:b]))
+                c = truth.columns(a, b)
+                self.log.send(c["q"], c["qd"], c["current"], c["tau"])
 
         self.sender = BatchSender(send_new)
         if args.viewer:

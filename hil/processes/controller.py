@@ -107,7 +107,13 @@ from hil.processes.clock import (
 )
 from hil.processes.drive_check import Row, compare, expected_nodes, mismatches, refusal
 from hil.results.references import LawReference
-from hil.results.rundir import RowsWriter, reference_path, rows_path, write_json_atomic
+from hil.results.rundir import (
+    CompactedRows,
+    RowsWriter,
+    reference_path,
+    rows_path,
+    write_json_atomic,
+)
 from hil.transport.bus import LOCKSTEP_POLL_US, recv_polling, send_burst
 from hil.transport.end_of_cycle import is_end_of_cycle, late_count
 from plant_emulator.build import build_plant
@@ -125,6 +131,8 @@ log = logging.getLogger("hil.control")
 #: at most this many cycles of what the law follows are written before the loop ends (for a run
 #: killed before its records are complete)
 _PLANNED_REFERENCE_MAX = 1 << 20
+#: the records go from lists into arrays every this many cycles where no rows file sets it
+_COMPACT_EVERY = 1024
 
 Mode = Literal["realtime", "lockstep"]
 #: the progress file is rewritten at most this often (s of wall time; the supervisor reads it)
@@ -351,12 +359,14 @@ class ControllerProcess:
         # safe stop route by these alone)
         self._drive_of = {cob: k for k, c in enumerate(self.drives) for cob in c.tpdo_cob_ids}
         self._encoder_of = {cob: e for e, c in enumerate(self.encoders) for cob in c.tpdo_cob_ids}
-        self.records = _Records()
-        # the records as they go (record_to): the rows file, the cycles in it, how often
+        #: the per-cycle records: the loop appends to the lists of ``self._tail``, which go into
+        #: arrays every ``_flush_every`` cycles (and to the rows file, where there is one)
+        self._tail = _Records()
+        self.records = CompactedRows(self._tail, self._tail_columns)
+        # the records as they go (record_to): the rows file, how often
         self._rows: RowsWriter | None = None
         self._rows_path: Path | None = None
-        self._flushed = 0
-        self._flush_every = 1 << 62
+        self._flush_every = _COMPACT_EVERY
         #: where to write how the OS schedules the loop (at its first cycle), or None
         self.process_file: Path | None = None
         self._heartbeat = heartbeat_message(nodes.master, NmtState.OPERATIONAL)
@@ -933,7 +943,7 @@ class ControllerProcess:
 
     def _record(self, s: _LoopState, k: int, out: CycleOutput, t_rpdo: float) -> None:
         """Append cycle ``k`` to the records."""
-        rec = self.records
+        rec = self._tail
         t_sync, ideal, realtime = s.t_sync, s.ideal, s.realtime
         rec.t.append(k * self.period)
         # the cycle's estimates are arrays of their own each cycle: kept as they are; the
@@ -1086,20 +1096,17 @@ class ControllerProcess:
             LawReference.of(self.controller, planned).save(reference_path(self._rows_path))
 
     def _flush_records(self) -> None:
-        """The rows recorded since the last flush, to the rows file."""
-        rows = self._rows
-        if rows is None:
-            return
-        a, b = self._flushed, len(self.records.missing)
-        rows.append(self._columns(a, b))
-        self._flushed = b
+        """The rows recorded since the last flush into arrays, and to the rows file."""
+        chunk = self.records.compact()
+        if self._rows is not None and chunk is not None:
+            self._rows.append(chunk)
 
-    def _columns(self, a: int, b: int | None = None) -> dict[str, np.ndarray]:
-        """The records of cycles ``a`` to ``b`` (all from ``a`` where None), as arrays."""
-        r = self.records
+    def _tail_columns(self, a: int, b: int) -> dict[str, np.ndarray]:
+        """Rows ``a`` to ``b`` of the records' tail (:class:`~hil.results.rundir.CompactedRows`),
+        as arrays."""
+        r = self._tail
         n = self.design.n
         n_act = len(self.design.drives)
-        b = len(r.missing) if b is None else b
 
         def arr(v: list[Any], width: int) -> np.ndarray:
             return np.array(v[a:b], dtype=float) if b > a else np.zeros((0, width))
@@ -1125,10 +1132,9 @@ class ControllerProcess:
     def write(self, path: Path) -> None:
         """Write the per-cycle records (``.npz``) and a summary (``.json`` beside it); the rows
         written as the loop went (:meth:`record_to`) are removed once the ``.npz`` is written."""
-        r = self.records
         with contextlib.suppress(OSError):  # the rows stay complete should the .npz not fit
             self._flush_records()
-        columns: dict[str, Any] = self._columns(0)
+        columns: dict[str, Any] = self.records.columns()
         try:
             np.savez_compressed(
                 path, **columns, baseline_lateness_us=np.array(self.baseline_lateness_us)
@@ -1140,7 +1146,7 @@ class ControllerProcess:
             self._rows.close(remove=True)
             self._rows = None
         if self.controller is not None:  # what the law followed, at the cycles it ran
-            LawReference.of(self.controller, np.array(r.t)).save(reference_path(path))
+            LawReference.of(self.controller, columns["t"]).save(reference_path(path))
         summary = {
             "mode": self.mode,
             "cycles": self.cycles_done,

@@ -68,6 +68,7 @@ that would not have fitted its period on a real wire.
 
 from __future__ import annotations
 
+import array
 import contextlib
 import logging
 import math
@@ -100,9 +101,9 @@ from hil.processes.drive_data import ENCODER_RANGE_REVS, drive_parameters, encod
 from hil.processes.faults import FaultInjector, frame_class
 from hil.processes.lockstep_wire import LockstepWire
 from hil.results.fault_log import write_fault_log
-from hil.results.rundir import RowsWriter, rows_path
+from hil.results.rundir import CompactedRows, RowsWriter, rows_path
 from hil.transport.bus import LOCKSTEP_POLL_US, recv_polling, send_burst
-from hil.transport.bus_load import CycleLoad, cycle_loads
+from hil.transport.bus_load import CycleLoad, cycle_load, wire_bits
 from hil.transport.end_of_cycle import end_of_cycle
 from plant_emulator.build import build_plant, initial_state
 from plant_emulator.drive import IdealTorqueDrive, ServoDrive
@@ -129,6 +130,8 @@ Mode = Literal["realtime", "lockstep"]
 _S = TypeVar("_S", Actuals, EncoderActuals)
 
 #: the NMT commands with which a master starts: after the release, a new master
+#: the truth goes from lists into arrays every this many rows where no rows file sets it
+_COMPACT_EVERY = 1024
 _RESETS = frozenset({int(NmtCommand.RESET_NODE), int(NmtCommand.RESET_COMMUNICATION)})
 #: lockstep: wall seconds without a SYNC, a power stage on, before simulated time runs by itself
 SYNC_WATCHDOG_S = 2.0
@@ -240,12 +243,19 @@ class Emulator:
         self.t0: float | None = None
         #: SYNCs served since the release (the cycle of the next truth row)
         self.sync_count = 0
-        self.truth = _Truth()
-        # the truth as it goes (record_to): the rows file, the rows in it, how often
+        #: the truth rows: appended to the lists of ``self._truth_tail``, which go into arrays
+        #: every ``_flush_every`` rows (and to the rows file, where there is one)
+        self._truth_tail = _Truth()
+        self.truth = CompactedRows(self._truth_tail, self._truth_columns)
+        # the truth as it goes (record_to): the rows file, how often
         self._rows: RowsWriter | None = None
-        self._flushed = 0
-        self._flush_every = 1 << 62
-        self._cycle_frames: list[list[tuple[int, bytes, bool]]] = [[]]
+        self._flush_every = _COMPACT_EVERY
+        #: the frames of the cycle on the wire now (``(id, data, extended)``: its SYNC first),
+        #: and of each cycle before it the frames and their wire bits (the bus load: no frame is
+        #: kept past its cycle)
+        self._cycle_frames: list[tuple[int, bytes, bool]] = []
+        self._cycle_counts = array.array("q")
+        self._cycle_bits = array.array("q")
         self._ticks = 0  # lockstep: periods of simulated time so far (node time = ticks·period)
         self._release_tick = 0
         self._last_sync_wall: float | None = None  # monotonic time of the last SYNC served
@@ -631,7 +641,7 @@ class Emulator:
 
     # -- bus ------------------------------------------------------------------------------------
     def _send(self, msg: can.Message) -> None:
-        self._cycle_frames[-1].append((msg.arbitration_id, bytes(msg.data), msg.is_extended_id))
+        self._cycle_frames.append((msg.arbitration_id, bytes(msg.data), msg.is_extended_id))
         if self._burst is not None:
             self._burst.append(msg)
         else:
@@ -654,12 +664,13 @@ class Emulator:
         return any(d.command.enabled for d in self.drives)
 
     def _record(self, t: float, *, synced: bool) -> None:
-        self.truth.t.append(t)
-        self.truth.x.append(self.x.copy())
-        self.truth.tau.append(self._joint_torques().copy())
-        self.truth.synced.append(synced)
-        self.truth.powered.append([d.command.enabled for d in self.drives])
-        if len(self.truth.t) - self._flushed >= self._flush_every:
+        tr = self._truth_tail
+        tr.t.append(t)
+        tr.x.append(self.x.copy())
+        tr.tau.append(self._joint_torques().copy())
+        tr.synced.append(synced)
+        tr.powered.append([d.command.enabled for d in self.drives])
+        if len(tr.powered) >= self._flush_every:
             self._flush_truth()
 
     def record_to(self, path: Path) -> None:
@@ -671,14 +682,14 @@ class Emulator:
         self._flush_every = max(1, round(0.25 / self.period))
 
     def _flush_truth(self) -> None:
-        if self._rows is not None:
-            a, b = self._flushed, len(self.truth.t)
-            self._rows.append(self._truth_columns(a, b))
-            self._flushed = b
+        """The rows since the last flush into arrays, and to the rows file."""
+        chunk = self.truth.compact()
+        if self._rows is not None and chunk is not None:
+            self._rows.append(chunk)
 
     def _truth_columns(self, a: int, b: int) -> dict[str, np.ndarray]:
-        """Truth rows ``a`` to ``b`` as arrays (the names of ``truth.npz``)."""
-        n, tr = self.plant.n, self.truth
+        """Rows ``a`` to ``b`` of the truth's tail as arrays (the names of ``truth.npz``)."""
+        n, tr = self.plant.n, self._truth_tail
         xs = np.array(tr.x[a:b]) if b > a else np.zeros((0, self.plant.n_state))
         return {
             "t": np.array(tr.t[a:b], dtype=float),
@@ -692,7 +703,7 @@ class Emulator:
 
     def _on_sync(self, msg: can.Message) -> None:
         if not sync_accepted(msg.data):  # the nodes reject it (EMCY 0x8240): time stands still
-            self._cycle_frames[-1].append((msg.arbitration_id, bytes(msg.data), msg.is_extended_id))
+            self._cycle_frames.append((msg.arbitration_id, bytes(msg.data), msg.is_extended_id))
             for node in self.nodes:
                 node.handle(msg)
             return
@@ -718,13 +729,15 @@ class Emulator:
                 self._release_tick = self._ticks
                 self.sync_count = 0
                 log.info("all drives enabled: t = 0 at this SYNC")
-            self._cycle_frames.append([(msg.arbitration_id, bytes(msg.data), msg.is_extended_id)])
+            closed = self._cycle_frames  # its bits are counted once the TPDOs are out
+            self._cycle_frames = [(msg.arbitration_id, bytes(msg.data), msg.is_extended_id)]
             self._fault_cycle()
             for node in self._hearing(msg):
                 node.handle(msg)
         finally:
             burst, self._burst = self._burst, None
             self._wire_burst(burst)
+        self._close_cycle(closed)
         if self.released:
             self._record(self._plant_time(), synced=True)
             self.sync_count += 1
@@ -782,7 +795,7 @@ class Emulator:
             now = self.now()
             if now - self._t_phys >= self.plant.max_step:  # a step per frame would cost the loop
                 self._integrate_to(now)
-        self._cycle_frames[-1].append((msg.arbitration_id, bytes(msg.data), msg.is_extended_id))
+        self._cycle_frames.append((msg.arbitration_id, bytes(msg.data), msg.is_extended_id))
         if (self.faults is not None or self._wire is not None) and not self._wire_in(msg):
             return
         for node in self.nodes:
@@ -818,7 +831,7 @@ class Emulator:
             )
         due = int(elapsed / self.period) - self._free_ticks
         for _ in range(min(due, max_ticks)):
-            self._cycle_frames.append([])  # a period of its own on the wire, without a SYNC
+            self._next_cycle()  # a period of its own on the wire, without a SYNC
             self._tick_period()
             self._free_ticks += 1
             self._record(self._plant_time(), synced=False)
@@ -859,7 +872,7 @@ class Emulator:
         self.free_running = True
         ticks = 0
         while self._powered() and ticks * self.period < limit_s:
-            self._cycle_frames.append([])
+            self._next_cycle()
             self._tick_period()
             self._free_ticks += 1
             ticks += 1
@@ -923,7 +936,20 @@ class Emulator:
         """Modelled wire time of the frames of each SYNC cycle from the first SYNC on (then of
         each period the lockstep watchdog ran); what came before the first SYNC is start-up."""
         # the last cycle has no SYNC to close it (shutdown): left out, as in hil.transport.bus_load
-        return cycle_loads(self._cycle_frames[1:-1], bitrate=bitrate, period=self.period)
+        return [
+            cycle_load(frames, bits, bitrate=bitrate, period=self.period)
+            for frames, bits in zip(self._cycle_counts[1:], self._cycle_bits[1:], strict=True)
+        ]
+
+    def _close_cycle(self, frames: list[tuple[int, bytes, bool]]) -> None:
+        """A cycle's frames, counted and timed on the wire (then let go)."""
+        self._cycle_counts.append(len(frames))
+        self._cycle_bits.append(sum(wire_bits(i, d, e) for i, d, e in frames))
+
+    def _next_cycle(self) -> None:
+        """A period without a SYNC begins (the lockstep watchdog's)."""
+        self._close_cycle(self._cycle_frames)
+        self._cycle_frames = []
 
     def write_faults(self, path: Path) -> None:
         """What the fault plan did (:mod:`hil.results.fault_log`); nothing without a plan."""
@@ -935,7 +961,7 @@ class Emulator:
         first (they stay complete should the ``.npz`` not fit the disk), then removed."""
         with contextlib.suppress(OSError):
             self._flush_truth()
-        columns: dict[str, Any] = self._truth_columns(0, len(self.truth.t))
+        columns: dict[str, Any] = self.truth.columns()
         try:
             np.savez_compressed(
                 path, **columns, joint_names=np.array(self.plant.mechanism.joint_names)

@@ -227,6 +227,12 @@ class Child:
         return "\n".join(text[-lines:])
 
 
+#: what a cycle's records may take to write at the end of a run, s (the controller's records and
+#: recording, the emulator's truth: some 40 µs a cycle on a 2-core VM, a 10 s gymnast run; twice
+#: that and more, so that a long run on a slower machine is not killed writing them)
+RECORDS_S_PER_CYCLE = 100e-6
+
+
 class ControllerStalls:
     """Stop the controller process (SIGSTOP) for given windows of its run, and continue it
     (SIGCONT): a fault plan's ``stall``, acting around the process, which knows nothing of it.
@@ -372,7 +378,13 @@ class Supervisor:
         self.hang_s = hang_s
         self.ready_timeout_s = ready_timeout_s
         self.show_progress = progress
+        #: how long the controller may take to exit after its last cycle, and each child to
+        #: stop after SIGTERM: this, plus :data:`RECORDS_S_PER_CYCLE` a planned cycle (their
+        #: records: a 600 s run at 1 kHz writes 600,000 cycles of them)
         self.shutdown_s = 15.0
+        self.stop_grace_s = 5.0
+        #: the cycles the controller plans (its progress file), once it said
+        self.planned_cycles = 0
         self.failure: str | None = None
         self.exit_codes: dict[str, int | None] = {}
         #: when each step of the run happened (:meth:`_mark`), into run.json as ``timeline``
@@ -516,9 +528,16 @@ class Supervisor:
                     return
             p = self._progress()
             now = time.monotonic()
-            if p is not None and p[0] >= p[1] and now - last_change > self.shutdown_s:
+            if p is not None:
+                self.planned_cycles = p[1]
+            if (
+                p is not None
+                and p[0] >= p[1]
+                and now - last_change > self._records_s(self.shutdown_s)
+            ):
                 self.failure = (
-                    f"controller did not exit within {self.shutdown_s} s of its last cycle"
+                    f"controller did not exit within {self._records_s(self.shutdown_s):.3g} s "
+                    "of its last cycle"
                 )
                 return
             if p != last_progress or stalled:
@@ -533,9 +552,13 @@ class Supervisor:
                 return
             time.sleep(0.05)
 
+    def _records_s(self, base_s: float) -> float:
+        """``base_s`` and the time the planned cycles' records may take to write."""
+        return base_s + self.planned_cycles * RECORDS_S_PER_CYCLE
+
     def _shutdown(self) -> None:
         for child in (self.controller, self.emulator, self.recorder):
-            code = child.stop(hurry=self._hurry)
+            code = child.stop(self._records_s(self.stop_grace_s), hurry=self._hurry)
             self.exit_codes[child.role] = code
         if self.show_progress:
             sys.stderr.write("\n")

@@ -33,10 +33,12 @@ import fnmatch
 import json
 import os
 import shutil
+import threading
 import time
 import uuid
 import zipfile
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -60,6 +62,7 @@ __all__ = [
     "RUN_JSON",
     "SCHEMA_VERSION",
     "TRUTH",
+    "CompactedRows",
     "RowsWriter",
     "Trace",
     "clear_run_dir",
@@ -251,6 +254,65 @@ class RowsWriter:
         self._file.close()
         if remove:
             self.path.unlink(missing_ok=True)
+
+
+class CompactedRows:
+    """Per-cycle records kept as arrays, not as Python objects per cycle.
+
+    The loop appends each cycle's values to the lists of ``tail`` (a dataclass of lists: a list
+    ``append`` is the cheapest record there is); :meth:`compact`, every few hundred cycles, turns
+    the tail into arrays (``convert(a, b)``: the tail's rows ``a`` to ``b`` as named arrays, rows
+    first) and empties it. A Python float in a list costs 32 bytes and a small array some 120; a
+    float in an array 8: a 600 s lockstep gymnast run kept 1.3 KB a cycle as lists (2.5 GiB
+    peak at the end, as the lists became arrays), some 0.3 KB so. :meth:`columns` gives any rows
+    as arrays, the compacted and the tail's alike. ``lock`` is held while rows move from the
+    tail to the arrays (a recording thread may read them meanwhile: it takes the lock too).
+    """
+
+    def __init__(self, tail: Any, convert: Callable[[int, int], dict[str, np.ndarray]]) -> None:
+        self.tail = tail
+        self._convert = convert
+        self._lists = [getattr(tail, f.name) for f in fields(tail)]
+        #: the lists' last, appended last each cycle: its length is the tail's rows
+        self._last = self._lists[-1]
+        self._chunks: list[dict[str, np.ndarray]] = []
+        self._base = 0
+        self.lock = threading.Lock()
+
+    def __len__(self) -> int:
+        return self._base + len(self._last)
+
+    def compact(self) -> dict[str, np.ndarray] | None:
+        """The tail's rows, as arrays, moved out of it (also returned; None: it was empty)."""
+        with self.lock:
+            m = len(self._last)
+            if m == 0:
+                return None
+            chunk = self._convert(0, m)
+            self._chunks.append(chunk)
+            for values in self._lists:
+                del values[:m]
+            self._base += m
+            return chunk
+
+    def columns(self, a: int = 0, b: int | None = None) -> dict[str, np.ndarray]:
+        """Rows ``a`` to ``b`` (to the last where None) as arrays, by name."""
+        with self.lock:
+            b = len(self) if b is None else b
+            parts: list[dict[str, np.ndarray]] = []
+            start = 0
+            for chunk in self._chunks:
+                m = len(next(iter(chunk.values())))
+                lo, hi = max(a, start) - start, min(b, start + m) - start
+                if hi > lo:
+                    parts.append({k: v[lo:hi] for k, v in chunk.items()})
+                start += m
+            lo, hi = max(a, self._base) - self._base, b - self._base
+            tail = self._convert(max(0, lo), max(0, lo, hi))
+            if not parts:
+                return tail
+            parts.append(tail)
+            return {k: np.concatenate([p[k] for p in parts]) for k in tail}
 
 
 def load_rows(path: Path) -> dict[str, np.ndarray] | None:
