@@ -328,18 +328,19 @@ class _Recording:
         r = proc.records
         self.log: ControllerLog | None = None
 
-        def send_new() -> None:  # the records' rows below their length exist in every column
-            b = len(r)
+        def send_new(max_rows: int | None) -> bool:  # rows below its length exist in all columns
+            end = len(r)
             if self.log is None:
-                if b == 0 or proc.controller is None:
-                    return
+                if end == 0 or proc.controller is None:
+                    return False
                 tip_path = LawReference.of(proc.controller, np.zeros(0)).tip_path
                 self.log = ControllerLog(
                     self.rec, mech.joint_names, drive_names(mech), proc.period, tip_path=tip_path
                 )
             a = self.log.sent
+            b = end if max_rows is None else min(end, a + max_rows)
             if b <= a:
-                return
+                return False
             c = r.columns(a, b)
             timing = {name: c[name] for name in TIMING}
             timing["deadline_miss"] = c["deadline_miss"].astype(float)
@@ -354,15 +355,16 @@ class _Recording:
                 timing=timing,
                 law=LawReference.of(proc.controller, np.arange(a, b) * proc.period, tip_path=False),
             )
+            return b < end
 
         self.sender = BatchSender(send_new)
         if args.viewer:
             self.sender.start()
 
     def close(self) -> None:
-        from hil.results.rerun_recording import close_recording
+        from hil.results.rerun_recording import close_recording, flush_recording
 
         try:
-            self.sender.close()
+            self.sender.close(lambda: flush_recording(self.rec))
         finally:
             close_recording(self.rec)

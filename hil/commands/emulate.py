@@ -231,21 +231,23 @@ class _Recording:
         )
         truth = emu.truth
 
-        def send_new() -> None:  # the truth's rows below its length exist in every column
-            a, b = self.log.sent, len(truth)
+        def send_new(max_rows: int | None) -> bool:  # rows below its length exist in all columns
+            a, end = self.log.sent, len(truth)
+            b = end if max_rows is None else min(end, a + max_rows)
             if b > a:
                 c = truth.columns(a, b)
                 self.log.send(c["q"], c["qd"], c["current"], c["tau"])
+            return b < end
 
         self.sender = BatchSender(send_new)
         if args.viewer:
             self.sender.start()
 
     def close(self, bus_load_pct: list[float]) -> None:
-        from hil.results.rerun_recording import close_recording
+        from hil.results.rerun_recording import close_recording, flush_recording
 
         try:
-            self.sender.close()
+            self.sender.close(lambda: flush_recording(self.rec))
             self.log.send_bus_load(bus_load_pct)
             self.log.finish()
         finally:

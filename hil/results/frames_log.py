@@ -21,7 +21,7 @@ import numpy as np
 
 from drives import cob_ids
 from hil.core.errors import ConfigError
-from hil.transport.bus_load import cycle_load, cycle_loads, frames_by_cycle
+from hil.transport.bus_load import cycle_load, wire_bits
 
 __all__ = [
     "LOG_SUFFIXES",
@@ -194,29 +194,51 @@ def frames_summary(
         "error": None,
         "bitrate": bitrate,
     }
-    messages = []
+    bits, counts = (wire or {}).get("bits"), (wire or {}).get("frames")
+    from_wire = isinstance(bits, list) and isinstance(counts, list) and len(bits) == len(counts)
+    # one pass, nothing kept per frame (a 600 s run's log has 4.8 million frames): the counts,
+    # and without the emulator's account each SYNC cycle's frames and wire bits as they come
+    frames = syncs = 0
+    tpdo: dict[str, int] = {}
+    cycle_frames: list[int] = []
+    cycle_bits: list[int] = []
+    sync_id = cob_ids.SYNC
     try:
         with can.LogReader(str(path)) as reader:
-            for msg in reader:
-                messages.append(msg)
+            for m in reader:
+                frames += 1
+                ext = m.is_extended_id
+                cob = m.arbitration_id
+                if cob == sync_id and not ext:
+                    syncs += 1
+                nid = None if ext else cob_ids.node_of_tpdo(cob)
+                if nid is not None:
+                    key = f"node {nid}"
+                    tpdo[key] = tpdo.get(key, 0) + 1
+                if from_wire or m.is_error_frame or m.is_remote_frame:
+                    continue
+                if cob == sync_id and not ext:  # a cycle from each SYNC to the next
+                    cycle_frames.append(1)
+                    cycle_bits.append(wire_bits(cob, bytes(m.data), False))
+                elif cycle_frames:  # (the frames before the first SYNC are start-up)
+                    cycle_frames[-1] += 1
+                    cycle_bits[-1] += wire_bits(cob, bytes(m.data), ext)
         out["readable"] = True
     except Exception as err:  # a log cut short: count what was read, say why it stopped
         out["error"] = f"{type(err).__name__}: {err}"
-    out["frames"] = len(messages)
-    out["sync"] = sum(
-        1 for m in messages if m.arbitration_id == cob_ids.SYNC and not m.is_extended_id
-    )
-    bits, counts = (wire or {}).get("bits"), (wire or {}).get("frames")
-    if isinstance(bits, list) and isinstance(counts, list) and len(bits) == len(counts):
+    out["frames"] = frames
+    out["sync"] = syncs
+    if from_wire:
         loads = [
             cycle_load(int(f), int(b), bitrate=bitrate, period=period)
-            for b, f in zip(bits, counts, strict=True)
+            for b, f in zip(bits, counts, strict=True)  # type: ignore[arg-type]
         ]
         out["bus_load_source"] = "emulator"
-    else:
-        loads = cycle_loads(
-            frames_by_cycle(messages, sync_id=cob_ids.SYNC), bitrate=bitrate, period=period
-        )
+    else:  # the last cycle has no SYNC to close it (shutdown): left out, as frames_by_cycle does
+        loads = [
+            cycle_load(f, b, bitrate=bitrate, period=period)
+            for f, b in zip(cycle_frames[:-1], cycle_bits[:-1], strict=True)
+        ]
         out["bus_load_source"] = "frames log"
     if loads:
         pct = np.array([c.load_pct for c in loads])
@@ -228,11 +250,5 @@ def frames_summary(
             out["bus_load_after_run_pct"] = {"cycles": len(loads) - n, "max": float(pct[n:].max())}
         out["cycles_not_fitting"] = int(sum(not c.fits for c in loads[:n]))
         out["bus_load_per_cycle"] = pct.round(3).tolist()
-    tpdo: dict[str, int] = {}
-    for m in messages:
-        nid = None if m.is_extended_id else cob_ids.node_of_tpdo(m.arbitration_id)
-        if nid is not None:
-            key = f"node {nid}"
-            tpdo[key] = tpdo.get(key, 0) + 1
     out["tpdo_per_node"] = tpdo
     return out

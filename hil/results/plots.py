@@ -125,6 +125,33 @@ def _grid(n: int) -> tuple[int, int]:
     return (n, 1) if n <= 3 else ((n + 1) // 2, 2)
 
 
+#: a line of more points than this is drawn as each bucket's extremes (:func:`_thin`)
+MAX_LINE_POINTS = 20_000
+
+
+def _thin(t: Any, y: Any) -> tuple[Any, Any]:
+    """``(t, y)`` of a line, thinned to at most :data:`MAX_LINE_POINTS` points where longer: the
+    samples in :data:`MAX_LINE_POINTS` / 2 buckets of equal length, each kept as its lowest and
+    its highest sample, in time order (every spike stays; NaN gaps stay gaps). A 600 s run at
+    1 kHz has 600,000 points a line, some 400 times what a plot's width in pixels can show:
+    drawn whole, a run's plots took 1 GiB and more and minutes of Agg."""
+    t, y = np.asarray(t), np.asarray(y)
+    n = len(y)
+    if n <= MAX_LINE_POINTS or y.ndim != 1 or len(t) != n:
+        return t, y
+    buckets = MAX_LINE_POINTS // 2
+    k = -(-n // buckets)
+    padded = np.full(buckets * k, np.nan)
+    padded[:n] = y
+    rows = padded.reshape(buckets, k)
+    base = np.arange(buckets) * k
+    lo = base + np.argmin(np.where(np.isnan(rows), np.inf, rows), axis=1)
+    hi = base + np.argmax(np.where(np.isnan(rows), -np.inf, rows), axis=1)
+    idx = np.unique(np.stack([lo, hi], axis=1))  # sorted, a bucket's one extreme once
+    idx = idx[idx < n]
+    return t[idx], y[idx]
+
+
 #: figures drawn and not saved yet (:func:`_rendering`: saved together, in parallel)
 _PENDING: list[list[tuple[Figure, Path]]] = []
 
@@ -292,7 +319,7 @@ def step_response_plot(
                     label=f"{what} limit {spec[key]:g} s",
                 )
         for label, colour, ls, t, q in runs:
-            ax.plot(t, q[:, lv.joint], color=colour, ls=ls, lw=1.4, label=label)
+            ax.plot(*_thin(t, q[:, lv.joint]), color=colour, ls=ls, lw=1.4, label=label)
         rec = next((m for m in metrics if m.get("joint") == name), None)
         if rec is not None and rec.get("rise_time_s") is not None:
             ax.plot(rec["rise_time_s"], r, "v", color="black", ms=6, label="measured rise time")
@@ -353,7 +380,7 @@ def _per_joint(
     for j, (ax, name) in enumerate(zip(axes, names, strict=False)):
         for label, kw, t, v in series:
             if v is not None and v.shape[1] > j and _finite(v[:, j]):
-                ax.plot(t, v[:, j], label=label, **kw)
+                ax.plot(*_thin(t, v[:, j]), label=label, **kw)
         ax.set_ylabel(f"{name} ({unit})")
         ax.grid(alpha=0.3)
         if j == 0:  # the same lines on every axis: one legend
@@ -438,7 +465,7 @@ def timing_plot(
         ax.grid(alpha=0.3)
         _legend(ax)
         t = np.arange(raw.size) * period_s
-        series.plot(t, raw, color=_BUS, lw=0.6)
+        series.plot(*_thin(t, raw), color=_BUS, lw=0.6)
         if realtime and key == "rpdo_latency_us":
             series.axhline(period_s * 1e6, color=_LIMIT, lw=1.2, label="deadline (one period)")
         if v.size and np.ptp(v) > 0:
@@ -470,7 +497,7 @@ def bus_load_plot(
     plan's ``windows`` shaded (in cycles)."""
     fig, (ax,) = _figure(1, height=3.0)
     k = np.arange(len(load_pct))
-    ax.plot(k, load_pct, color=_BUS, lw=0.8, label="modelled load of the cycle")
+    ax.plot(*_thin(k, load_pct), color=_BUS, lw=0.8, label="modelled load of the cycle")
     mean = float(np.mean(load_pct))
     ax.axhline(mean, color="0.3", ls="--", lw=1, label=f"mean {mean:.1f} %")
     ax.axhline(100.0, color="black", lw=1, label="100 %: the period is full")
@@ -748,12 +775,14 @@ def velocity_estimate_plot(
         left, right = axes[j]
         e_kf, e_fd = kalman[:, j] - truth[:, j], fd[:, j] - truth[:, j]
         rms_kf, rms_fd = (format_value(rms(e), " rad/s") for e in (e_kf, e_fd))
-        left.plot(t, truth[:, j], color=_TRUE, lw=3.0, alpha=0.55, label="true")
-        left.plot(t, fd[:, j], color=_FD, lw=0.7, alpha=0.8, label="finite difference")
-        left.plot(t, kalman[:, j], color=_KF, lw=1.2, label="Kalman")
+        left.plot(*_thin(t, truth[:, j]), color=_TRUE, lw=3.0, alpha=0.55, label="true")
+        left.plot(*_thin(t, fd[:, j]), color=_FD, lw=0.7, alpha=0.8, label="finite difference")
+        left.plot(*_thin(t, kalman[:, j]), color=_KF, lw=1.2, label="Kalman")
         left.set_ylabel(f"{name} (rad/s)")
-        right.plot(t, e_fd, color=_FD, lw=0.7, alpha=0.8, label=f"finite difference, RMS {rms_fd}")
-        right.plot(t, e_kf, color=_KF, lw=1.2, label=f"Kalman, RMS {rms_kf}")
+        right.plot(
+            *_thin(t, e_fd), color=_FD, lw=0.7, alpha=0.8, label=f"finite difference, RMS {rms_fd}"
+        )
+        right.plot(*_thin(t, e_kf), color=_KF, lw=1.2, label=f"Kalman, RMS {rms_kf}")
         right.axhline(0.0, color="black", lw=0.6)
         r_kf, r_fd = rms(e_kf), rms(e_fd)
         note = f"Kalman / finite difference {format_value(r_kf / r_fd)}" if r_kf and r_fd else ""

@@ -71,6 +71,7 @@ from plant_emulator.plant import CoupledPlant
 
 __all__ = [
     "BATCH_INTERVAL_S",
+    "CLOSE_BATCH_ROWS",
     "CYCLE",
     "DRAW_PERIOD_S",
     "SIM_TIME",
@@ -82,6 +83,7 @@ __all__ = [
     "blueprint",
     "close_recording",
     "drive_names",
+    "flush_recording",
     "open_for_process",
     "open_for_variant",
     "open_recording",
@@ -100,6 +102,8 @@ TIMING = ("sync_lateness_us", "tpdo_latency_us", "compute_us", "rpdo_latency_us"
 CYCLE = "cycle"
 #: the mechanism is drawn every this much simulated time (s): smooth to the eye, cheap to send
 DRAW_PERIOD_S = 0.005
+#: rows a batch of :meth:`BatchSender.close` sends at most (20 s of a 1 kHz loop)
+CLOSE_BATCH_ROWS = 20_000
 #: length of the tip's trail (s)
 TRAIL_S = 0.5
 #: a live viewer gets the rows collected since the last batch this often (s)
@@ -197,6 +201,15 @@ def start_rerun(port: int, *args: str, timeout_s: float = 15.0) -> subprocess.Po
             raise HilError(f"rerun did not listen on 127.0.0.1:{port} within {timeout_s:g} s")
         time.sleep(0.05)
     return proc
+
+
+def flush_recording(rec: rr.RecordingStream, timeout_s: float = 30.0) -> None:
+    """Flush what was sent to the sinks (a file sink: to its file), waiting at most
+    ``timeout_s``; a viewer that went away is warned of, not waited for."""
+    try:
+        rec.flush(timeout_sec=timeout_s)
+    except RuntimeError as err:
+        log.warning("recording: %s", err)
 
 
 def close_recording(rec: rr.RecordingStream, timeout_s: float = 2.0) -> None:
@@ -661,13 +674,18 @@ class ControllerLog:
 class BatchSender:
     """Send what a process collected since the last batch, every ``interval_s``, from a thread.
 
-    ``send_new`` sends the rows collected since its last call (the loggers keep count); it
-    runs on this thread only, never on the loop's. :meth:`close` stops the thread and sends the
-    rest. Without a live viewer nothing needs to arrive early: then the thread is not started
-    and everything is sent by :meth:`close`, after the loop.
+    ``send_new(max_rows)`` sends the rows collected since its last call, at most ``max_rows``
+    of them (None: all), and says whether rows are left (the loggers keep count); it runs on
+    this thread only, never on the loop's. :meth:`close` stops the thread and sends the rest, in
+    batches of :data:`CLOSE_BATCH_ROWS` rows: the recording's sink writes each to its file
+    before the next is built, so a long run's recording never sits in memory whole (a 600 s
+    lockstep gymnast run's is 400 MB). Without a live viewer nothing needs to arrive early: then
+    the thread is not started and everything is sent by :meth:`close`, after the loop.
     """
 
-    def __init__(self, send_new: Callable[[], None], interval_s: float = BATCH_INTERVAL_S) -> None:
+    def __init__(
+        self, send_new: Callable[[int | None], bool], interval_s: float = BATCH_INTERVAL_S
+    ) -> None:
         self.send_new = send_new
         self.interval_s = interval_s
         self._stop = threading.Event()
@@ -681,19 +699,22 @@ class BatchSender:
     def _run(self) -> None:
         while not self._stop.wait(self.interval_s):
             try:
-                self.send_new()
+                self.send_new(None)
             except Exception as err:  # kept and re-raised by close(), on the caller's thread
                 self.error = err
                 return
 
-    def close(self) -> None:
-        """Stop the thread, then send what is left (re-raises an error of the thread)."""
+    def close(self, flush: Callable[[], None] | None = None) -> None:
+        """Stop the thread, then send what is left, batch by batch (``flush`` after each: the
+        recording's own), re-raising an error of the thread."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join()
         if self.error is not None:
             raise self.error
-        self.send_new()
+        while self.send_new(CLOSE_BATCH_ROWS):
+            if flush is not None:
+                flush()
 
 
 # -- glue for the processes and the offline runs ---------------------------------------------------

@@ -242,3 +242,24 @@ def test_fault_windows_are_shaded_on_the_time_series(tmp_path: Path) -> None:
         assert (0.2, 0.3) not in [tuple(round(x, 6) for x in s) for s in _spans(hist)]
     texts = [t.get_text().strip() for t in series0.texts]
     assert texts == ["drive_fault", "load_torque"]
+
+
+def test_a_long_line_is_drawn_thinned_keeping_every_spike_and_gap() -> None:
+    """:func:`hil.results.plots._thin`: a line past MAX_LINE_POINTS keeps each bucket's lowest
+    and highest sample, in time order; a short one is drawn whole."""
+    from hil.results.plots import MAX_LINE_POINTS, _thin
+
+    t = np.arange(600_000) * 1e-3
+    y = np.sin(t)
+    y[123_457] = 50.0  # one cycle's spike
+    y[300_000:300_500] = np.nan  # a gap
+    tt, yy = _thin(t, y)
+    assert len(tt) <= MAX_LINE_POINTS
+    assert np.all(np.diff(tt) > 0)
+    assert np.nanmax(yy) == 50.0
+    assert tt[np.nanargmax(yy)] == t[123_457]
+    assert np.isnan(yy).any()
+    assert np.nanmin(yy) == pytest.approx(-1.0, abs=1e-6)
+    short_t, short_y = _thin(t[:1000], y[:1000])
+    assert short_t is not None
+    assert np.array_equal(short_y, y[:1000])

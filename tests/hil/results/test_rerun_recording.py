@@ -127,32 +127,45 @@ def test_gymnast_drawing_hangs_from_the_bar() -> None:
     np.testing.assert_allclose(d.tip, g.joints(g.home)[-1])
 
 
-def test_batch_sender_sends_from_its_thread_and_the_rest_at_close() -> None:
+def test_batch_sender_sends_from_its_thread_and_the_rest_at_close(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Every row once, in order: batches from its thread while the rows come, then the rest at
+    close, in batches of at most CLOSE_BATCH_ROWS, the recording flushed after each."""
+    import hil.results.rerun_recording as rrmod
+
+    monkeypatch.setattr(rrmod, "CLOSE_BATCH_ROWS", 7)
     rows: list[int] = []
     sent: list[tuple[int, int]] = []
     threads: set[str] = set()
+    flushed: list[int] = []
 
-    def send_new() -> None:
+    def send_new(max_rows: int | None) -> bool:
         threads.add(threading.current_thread().name)
         a = sum(b - a for a, b in sent)
-        b = len(rows)
+        end = len(rows)
+        b = end if max_rows is None else min(end, a + max_rows)
         if b > a:
             sent.append((a, b))
+        return b < end
 
     sender = BatchSender(send_new, interval_s=0.02)
     sender.start()
     for k in range(40):
         rows.append(k)
         time.sleep(0.005)
-    sender.close()
-    assert sum(b - a for a, b in sent) == 40  # every row once, in order
+    rows.extend(range(40, 70))  # 30 rows the thread never saw: the close's, 7 at a time
+    sender.close(lambda: flushed.append(sum(b - a for a, b in sent)))
+    assert sum(b - a for a, b in sent) == 70  # every row once, in order
     assert all(sent[i][1] == sent[i + 1][0] for i in range(len(sent) - 1))
-    assert len(sent) >= 3  # several batches while the rows came
+    assert len(sent) >= 3 + 5  # several batches while the rows came, then 5 at close
+    assert all(b - a <= 7 for a, b in sent[-5:])
+    assert flushed[-1] == 70 - sent[-1][1] + sent[-1][0]  # flushed after each batch but the last
     assert "rerun-batches" in threads
 
 
 def test_batch_sender_reraises_the_threads_error() -> None:
-    def send_new() -> None:
+    def send_new(max_rows: int | None) -> bool:
         raise ValueError("bad column")
 
     sender = BatchSender(send_new, interval_s=0.01)
