@@ -25,11 +25,12 @@ sets the step responses of all variants of an offline run side by side.
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ParamSpec, TypeVar
 
 import numpy as np
 from matplotlib import colormaps
@@ -125,6 +126,9 @@ def _grid(n: int) -> tuple[int, int]:
     return (n, 1) if n <= 3 else ((n + 1) // 2, 2)
 
 
+_P = ParamSpec("_P")
+_T = TypeVar("_T")
+
 #: a line of more points than this is drawn as each bucket's extremes (:func:`_thin`)
 MAX_LINE_POINTS = 20_000
 
@@ -204,6 +208,17 @@ def _rendering(workers: int | None = None) -> Iterator[None]:
         if os.waitstatus_to_exitcode(status) != 0:
             for fig, path in share:
                 fig.savefig(path, dpi=DPI)
+
+
+def _rendered(func: Callable[_P, _T]) -> Callable[_P, _T]:
+    """``func`` inside :func:`_rendering`: the figures it draws saved at its end, in parallel."""
+
+    @functools.wraps(func)
+    def rendered(*args: _P.args, **kwargs: _P.kwargs) -> _T:
+        with _rendering():
+            return func(*args, **kwargs)
+
+    return rendered
 
 
 def _shares(jobs: list[tuple[Figure, Path]], n: int) -> list[list[tuple[Figure, Path]]]:
@@ -568,6 +583,7 @@ def mechanism_plot(
 
 
 # -- one run ---------------------------------------------------------------------------------------
+@_rendered
 def run_plots(
     out_dir: Path,
     variant: Variant,
@@ -609,33 +625,6 @@ def run_plots(
     list of Plot
         In the order a report shows them.
     """
-    with _rendering():
-        return _draw_run_plots(
-            out_dir,
-            variant,
-            spec,
-            run,
-            title=title,
-            plant=plant,
-            law=law,
-            offline=offline,
-            fault_windows=fault_windows,
-        )
-
-
-def _draw_run_plots(
-    out_dir: Path,
-    variant: Variant,
-    spec: Mapping[str, float],
-    run: RunData,
-    *,
-    title: str,
-    plant: CoupledPlant,
-    law: LawReference | None = None,
-    offline: RunData | None = None,
-    fault_windows: Windows = (),
-) -> list[Plot]:
-    """:func:`run_plots`: the figures drawn (and saved, or handed to :func:`_rendering`)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     mech = plant.mechanism
     names = list(mech.joint_names)

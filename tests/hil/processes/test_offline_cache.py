@@ -7,8 +7,7 @@ import dataclasses
 import json
 import os
 import shutil
-import subprocess
-import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -99,33 +98,25 @@ def test_an_entry_is_all_or_nothing_and_the_cache_is_trimmed(
     assert sorted(p.name for p in root.iterdir()) == ["k4", "k5"]
 
 
-def _hil_run(out: Path, *args: str) -> dict[str, Any]:
-    proc = subprocess.run(
-        [
-            *(sys.executable, "-m", "hil", "run", str(SCENARIOS / "motor_step.toml")),
-            *("--duration", "0.3", "--out", str(out), "--json", "--quiet", "--plots", "none"),
-            *("--no-recording", *args),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=REPO,
+def _run(hil_run: Callable[..., dict[str, Any]], out: Path, *args: str) -> dict[str, Any]:
+    """A short motor step (the ``hil_run`` fixture: it must be ok), with what its ``run.json``
+    says of the offline cache."""
+    report = hil_run(
+        *(str(SCENARIOS / "motor_step.toml"), "--duration", "0.3", "--out", str(out)),
+        *("--plots", "none", "--no-recording", *args),
     )
-    assert proc.stdout.strip(), proc.stderr
-    report = json.loads(proc.stdout)
-    assert report["outcome"] == "ok", report.get("error")
     report["_offline_cache"] = json.loads((out / "run.json").read_text())["offline_cache"]
     return report
 
 
 def test_a_second_run_takes_the_offline_results_from_the_cache(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, hil_run: Callable[..., dict[str, Any]]
 ) -> None:
     monkeypatch.setenv("HIL_CACHE_DIR", str(tmp_path / "cache"))
-    first = _hil_run(tmp_path / "first")
+    first = _run(hil_run, tmp_path / "first")
     assert first["_offline_cache"]["hit"] is False
     assert first["_offline_cache"]["stored"]
-    second = _hil_run(tmp_path / "second")
+    second = _run(hil_run, tmp_path / "second")
     assert second["_offline_cache"] == {
         "key": first["_offline_cache"]["key"],
         "hit": True,
@@ -137,7 +128,7 @@ def test_a_second_run_takes_the_offline_results_from_the_cache(
     assert second["phases_s"]["offline"] < first["phases_s"]["offline"]
     # --no-offline-cache runs it again (the same trace: the offline run is deterministic, but
     # for its per-cycle compute times) and leaves the cache as it was
-    third = _hil_run(tmp_path / "third", "--no-offline-cache")
+    third = _run(hil_run, tmp_path / "third", "--no-offline-cache")
     assert third["_offline_cache"] == {"key": None, "hit": False, "stored": False}
     assert len(list((tmp_path / "cache" / "offline").iterdir())) == 1
     a = json.loads((tmp_path / "first" / OFFLINE_REPORT).read_text())
@@ -146,18 +137,18 @@ def test_a_second_run_takes_the_offline_results_from_the_cache(
 
 
 def test_an_entry_that_does_not_read_is_run_again(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, hil_run: Callable[..., dict[str, Any]]
 ) -> None:
     monkeypatch.setenv("HIL_CACHE_DIR", str(tmp_path / "cache"))
-    first = _hil_run(tmp_path / "first")
+    first = _run(hil_run, tmp_path / "first")
     key = first["_offline_cache"]["key"]
     trace = tmp_path / "cache" / "offline" / key / OFFLINE_TRACE
     trace.write_bytes(trace.read_bytes()[:100])  # cut short
-    again = _hil_run(tmp_path / "again")
+    again = _run(hil_run, tmp_path / "again")
     assert again["_offline_cache"]["hit"] is False
     a = json.loads((tmp_path / "first" / OFFLINE_REPORT).read_text())
     b = json.loads((tmp_path / "again" / OFFLINE_REPORT).read_text())
     assert a["metrics"] == b["metrics"]
     assert again["_offline_cache"]["stored"]  # the bad entry replaced
     assert trace.read_bytes() == (tmp_path / "again" / OFFLINE_TRACE).read_bytes()
-    assert _hil_run(tmp_path / "third")["_offline_cache"]["hit"] is True
+    assert _run(hil_run, tmp_path / "third")["_offline_cache"]["hit"] is True
