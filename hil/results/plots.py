@@ -27,6 +27,9 @@ from __future__ import annotations
 import contextlib
 import functools
 import os
+import signal
+import time
+import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -191,7 +194,9 @@ def _rendering(workers: int | None = None) -> Iterator[None]:
     shares = _shares(jobs, workers if hasattr(os, "fork") else 1)
     children: list[tuple[int, list[tuple[Figure, Path]]]] = []
     for share in shares[1:]:
-        pid = os.fork()
+        with warnings.catch_warnings():  # 3.12+ warns of fork beside threads (rerun's): the
+            warnings.simplefilter("ignore", DeprecationWarning)  # child only saves, then exits
+            pid = os.fork()
         if pid == 0:  # pragma: no cover - the child's exit status is what the parent sees
             status = 1
             try:
@@ -203,11 +208,30 @@ def _rendering(workers: int | None = None) -> Iterator[None]:
         children.append((pid, share))
     for fig, path in shares[0] if shares else []:
         fig.savefig(path, dpi=DPI)
+    deadline = time.monotonic() + _CHILD_TIMEOUT_S
     for pid, share in children:
-        _, status = os.waitpid(pid, 0)
-        if os.waitstatus_to_exitcode(status) != 0:
+        if not _child_done(pid, deadline):
             for fig, path in share:
                 fig.savefig(path, dpi=DPI)
+
+
+#: how long the figures' children may take, all together (s): then they are killed and their
+#: share saved by the parent (a child stuck on a lock some other thread held at the fork)
+_CHILD_TIMEOUT_S = 300.0
+
+
+def _child_done(pid: int, deadline: float) -> bool:
+    """Whether child ``pid`` exited 0 (waited for until ``deadline``, then killed)."""
+    while True:
+        done, status = os.waitpid(pid, os.WNOHANG)
+        if done:
+            return os.waitstatus_to_exitcode(status) == 0
+        if time.monotonic() > deadline:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+            return False
+        time.sleep(0.005)
 
 
 def _rendered(func: Callable[_P, _T]) -> Callable[_P, _T]:

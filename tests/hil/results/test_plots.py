@@ -263,3 +263,44 @@ def test_a_long_line_is_drawn_thinned_keeping_every_spike_and_gap() -> None:
     short_t, short_y = _thin(t[:1000], y[:1000])
     assert short_t is not None
     assert np.array_equal(short_y, y[:1000])
+
+
+def test_figures_a_failing_child_was_to_save_are_saved_by_the_parent(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """:func:`hil.results.plots._rendering` with two processes: the forked child's share is
+    saved again by the parent when the child fails, so every figure is there; none is left as a
+    zombie."""
+    import os
+
+    from matplotlib.figure import Figure
+
+    import hil.results.plots as plots
+
+    parent = os.getpid()
+    marks = tmp_path / "marks"
+    marks.mkdir()
+    out = tmp_path / "plots"
+    out.mkdir()
+    saved_by: dict[str, int] = {}
+    real = Figure.savefig
+
+    def savefig(self: Figure, path: Any, **kw: Any) -> None:
+        if os.getpid() != parent:
+            (marks / Path(path).name).touch()  # the child tried this one
+            raise OSError(28, "No space left on device")  # the child fails
+        saved_by[Path(path).name] = os.getpid()
+        real(self, path, **kw)
+
+    monkeypatch.setattr(Figure, "savefig", savefig)
+    with plots._rendering(workers=2):
+        for k in range(4):
+            fig = Figure(figsize=(2, 2))
+            for _ in range(k + 1):
+                fig.add_subplot(k + 1, 1, _ + 1).plot([0, 1], [0, k])
+            plots._save(fig, out / f"f{k}.png", f"figure {k}")
+    assert sorted(p.name for p in out.iterdir()) == [f"f{k}.png" for k in range(4)]
+    assert len(list(marks.iterdir())) == 1  # the child had a share (the first it tried)
+    assert set(saved_by.values()) == {parent}
+    with pytest.raises(ChildProcessError):
+        os.waitpid(-1, os.WNOHANG)  # no child left to reap
