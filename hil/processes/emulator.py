@@ -129,9 +129,9 @@ log = logging.getLogger("hil.emulate")
 Mode = Literal["realtime", "lockstep"]
 _S = TypeVar("_S", Actuals, EncoderActuals)
 
-#: the NMT commands with which a master starts: after the release, a new master
 #: the truth goes from lists into arrays every this many rows where no rows file sets it
 _COMPACT_EVERY = 1024
+#: the NMT commands with which a master starts: after the release, a new master
 _RESETS = frozenset({int(NmtCommand.RESET_NODE), int(NmtCommand.RESET_COMMUNICATION)})
 #: lockstep: wall seconds without a SYNC, a power stage on, before simulated time runs by itself
 SYNC_WATCHDOG_S = 2.0
