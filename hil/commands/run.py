@@ -335,13 +335,12 @@ def run(args: argparse.Namespace) -> int:
         else:
             offline_cache = {"key": key, "hit": True, "from": str(cache.cache_dir() / str(key))}
         if rid is not None:
-            recorded = run
             record_offline = functools.partial(
                 _record_offline,
                 out / recording_file("offline"),
                 scenario.name,
                 variant,
-                recorded,
+                run,
                 mode=args.mode,
                 rid=rid,
                 viewer_url=viewer_url,
