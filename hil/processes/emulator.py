@@ -103,7 +103,7 @@ from hil.processes.lockstep_wire import LockstepWire
 from hil.results.fault_log import write_fault_log
 from hil.results.rundir import CompactedRows, RowsWriter, rows_path
 from hil.transport.bus import LOCKSTEP_POLL_US, recv_polling, send_burst
-from hil.transport.bus_load import CycleLoad, cycle_load, wire_bits
+from hil.transport.bus_load import CycleLoad, cycle_bits, cycle_load
 from hil.transport.end_of_cycle import end_of_cycle
 from plant_emulator.build import build_plant, initial_state
 from plant_emulator.drive import IdealTorqueDrive, ServoDrive
@@ -944,7 +944,7 @@ class Emulator:
     def _close_cycle(self, frames: list[tuple[int, bytes, bool]]) -> None:
         """A cycle's frames, counted and timed on the wire (then let go)."""
         self._cycle_counts.append(len(frames))
-        self._cycle_bits.append(sum(wire_bits(i, d, e) for i, d, e in frames))
+        self._cycle_bits.append(cycle_bits(frames))
 
     def _next_cycle(self) -> None:
         """A period without a SYNC begins (the lockstep watchdog's)."""

@@ -21,7 +21,7 @@ import numpy as np
 
 from drives import cob_ids
 from hil.core.errors import ConfigError
-from hil.transport.bus_load import cycle_load, wire_bits
+from hil.transport.bus_load import CycleLoad, cycle_bits, cycle_load
 
 __all__ = [
     "LOG_SUFFIXES",
@@ -200,29 +200,27 @@ def frames_summary(
     # and without the emulator's account each SYNC cycle's frames and wire bits as they come
     frames = syncs = 0
     tpdo: dict[str, int] = {}
-    cycle_frames: list[int] = []
-    cycle_bits: list[int] = []
-    sync_id = cob_ids.SYNC
+    loads: list[CycleLoad] = []
+    cycle: list[tuple[int, bytes, bool]] | None = None  # the SYNC cycle now (None: start-up)
     try:
         with can.LogReader(str(path)) as reader:
             for m in reader:
                 frames += 1
-                ext = m.is_extended_id
-                cob = m.arbitration_id
-                if cob == sync_id and not ext:
-                    syncs += 1
+                ext, cob = m.is_extended_id, m.arbitration_id
+                is_sync = cob == cob_ids.SYNC and not ext
+                syncs += is_sync
                 nid = None if ext else cob_ids.node_of_tpdo(cob)
                 if nid is not None:
                     key = f"node {nid}"
                     tpdo[key] = tpdo.get(key, 0) + 1
                 if from_wire or m.is_error_frame or m.is_remote_frame:
                     continue
-                if cob == sync_id and not ext:  # a cycle from each SYNC to the next
-                    cycle_frames.append(1)
-                    cycle_bits.append(wire_bits(cob, bytes(m.data), False))
-                elif cycle_frames:  # (the frames before the first SYNC are start-up)
-                    cycle_frames[-1] += 1
-                    cycle_bits[-1] += wire_bits(cob, bytes(m.data), ext)
+                if is_sync:  # a cycle from each SYNC to the next
+                    if cycle is not None:
+                        loads.append(_load(cycle, bitrate, period))
+                    cycle = []
+                if cycle is not None:
+                    cycle.append((cob, bytes(m.data), ext))
         out["readable"] = True
     except Exception as err:  # a log cut short: count what was read, say why it stopped
         out["error"] = f"{type(err).__name__}: {err}"
@@ -235,10 +233,6 @@ def frames_summary(
         ]
         out["bus_load_source"] = "emulator"
     else:  # the last cycle has no SYNC to close it (shutdown): left out, as frames_by_cycle does
-        loads = [
-            cycle_load(f, b, bitrate=bitrate, period=period)
-            for f, b in zip(cycle_frames[:-1], cycle_bits[:-1], strict=True)
-        ]
         out["bus_load_source"] = "frames log"
     if loads:
         pct = np.array([c.load_pct for c in loads])
@@ -252,3 +246,7 @@ def frames_summary(
         out["bus_load_per_cycle"] = pct.round(3).tolist()
     out["tpdo_per_node"] = tpdo
     return out
+
+
+def _load(cycle: list[tuple[int, bytes, bool]], bitrate: float, period: float) -> CycleLoad:
+    return cycle_load(len(cycle), cycle_bits(cycle), bitrate=bitrate, period=period)

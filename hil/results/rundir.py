@@ -270,7 +270,6 @@ class CompactedRows:
     """
 
     def __init__(self, tail: Any, convert: Callable[[int, int], dict[str, np.ndarray]]) -> None:
-        self.tail = tail
         self._convert = convert
         self._lists = [getattr(tail, f.name) for f in fields(tail)]
         #: the lists' last, appended last each cycle: its length is the tail's rows

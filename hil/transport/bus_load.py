@@ -10,7 +10,7 @@ SYNC's COB-ID (``drives.cob_ids.SYNC`` on this bench).
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -18,7 +18,7 @@ import can
 
 from hil.transport.bus_timing import CRC15_POLYNOMIAL, INTERFRAME_SPACE_BITS
 
-__all__ = ["CycleLoad", "cycle_load", "cycle_loads", "frames_by_cycle", "wire_bits"]
+__all__ = ["CycleLoad", "cycle_bits", "cycle_load", "frames_by_cycle", "wire_bits"]
 
 
 @dataclass(frozen=True)
@@ -132,19 +132,11 @@ def cycle_load(frames: int, bits: int, *, bitrate: float, period: float) -> Cycl
     return CycleLoad(frames, bits, 100.0 * t / period, t <= period)
 
 
-def cycle_loads(
-    cycles: Iterable[Sequence[tuple[int, bytes, bool]]], *, bitrate: float, period: float
-) -> list[CycleLoad]:
-    """Load of each cycle, given its frames as ``(id, data, extended)``."""
-    return [
-        cycle_load(
-            len(frames),
-            sum(wire_bits(i, d, e) for i, d, e in frames),
-            bitrate=bitrate,
-            period=period,
-        )
-        for frames in cycles
-    ]
+def cycle_bits(frames: Iterable[tuple[int, bytes, bool]]) -> int:
+    """The wire bits of one cycle's frames, given as ``(id, data, extended)`` (counted as each
+    cycle closes: the emulator's wire account and a frames log's, no frame kept past its
+    cycle)."""
+    return sum(wire_bits(i, d, e) for i, d, e in frames)
 
 
 def frames_by_cycle(
