@@ -49,7 +49,7 @@ from hil.results.summary import format_value
 from plant_emulator.mechanisms.base import FloatArray, Mechanism
 from plant_emulator.plant import CoupledPlant
 
-__all__ = ["Plot", "RunData", "markdown", "run_plots", "variants_plot"]
+__all__ = ["Plot", "RunData", "markdown", "rendering", "run_plots", "save_figure", "variants_plot"]
 
 DPI = 100
 WIDTH_IN = 9.0
@@ -159,23 +159,29 @@ def _thin(t: Any, y: Any) -> tuple[Any, Any]:
     return t[idx], y[idx]
 
 
-#: figures drawn and not saved yet (:func:`_rendering`: saved together, in parallel)
-_PENDING: list[list[tuple[Figure, Path]]] = []
+#: figures drawn and not saved yet (:func:`rendering`: saved together, in parallel), with their dpi
+_PENDING: list[list[tuple[Figure, Path, int]]] = []
 
 
 def _save(fig: Figure, path: Path, title: str) -> None:
     """``title``: the plot's caption, then (on a second line) the run. Inside
-    :func:`_rendering` the figure is saved when that ends."""
+    :func:`rendering` the figure is saved when that ends."""
     fig.suptitle(title, fontsize=10.5)
+    save_figure(fig, path)
+
+
+def save_figure(fig: Figure, path: Path, dpi: int = DPI) -> None:
+    """``fig.savefig(path, dpi=dpi)``, now or, inside :func:`rendering`, when that ends (with
+    the other figures drawn inside it, in parallel)."""
     if _PENDING:
-        _PENDING[-1].append((fig, path))
+        _PENDING[-1].append((fig, path, dpi))
         return
-    fig.savefig(path, dpi=DPI)
+    fig.savefig(path, dpi=dpi)
 
 
 @contextlib.contextmanager
-def _rendering(workers: int | None = None) -> Iterator[None]:
-    """Save the figures :func:`_save` gets inside it at its end, shared out among ``workers``
+def rendering(workers: int | None = None) -> Iterator[None]:
+    """Save the figures :func:`save_figure` gets inside it at its end, shared out among ``workers``
     processes (default: the CPUs this process may run on, at most 2).
 
     Drawing a figure (``savefig``: ticks, text, lines rasterised by Agg) is most of a plot's
@@ -192,7 +198,7 @@ def _rendering(workers: int | None = None) -> Iterator[None]:
     if workers is None:
         workers = min(2, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
     shares = _shares(jobs, workers if hasattr(os, "fork") else 1)
-    children: list[tuple[int, list[tuple[Figure, Path]]]] = []
+    children: list[tuple[int, list[tuple[Figure, Path, int]]]] = []
     for share in shares[1:]:
         with warnings.catch_warnings():  # 3.12+ warns of fork beside threads (rerun's): the
             warnings.simplefilter("ignore", DeprecationWarning)  # child only saves, then exits
@@ -200,19 +206,19 @@ def _rendering(workers: int | None = None) -> Iterator[None]:
         if pid == 0:  # pragma: no cover - the child's exit status is what the parent sees
             status = 1
             try:
-                for fig, path in share:
-                    fig.savefig(path, dpi=DPI)
+                for fig, path, dpi in share:
+                    fig.savefig(path, dpi=dpi)
                 status = 0
             finally:
                 os._exit(status)
         children.append((pid, share))
-    for fig, path in shares[0] if shares else []:
-        fig.savefig(path, dpi=DPI)
+    for fig, path, dpi in shares[0] if shares else []:
+        fig.savefig(path, dpi=dpi)
     deadline = time.monotonic() + _CHILD_TIMEOUT_S
     for pid, share in children:
         if not _child_done(pid, deadline):
-            for fig, path in share:
-                fig.savefig(path, dpi=DPI)
+            for fig, path, dpi in share:
+                fig.savefig(path, dpi=dpi)
 
 
 #: how long the figures' children may take, all together (s): then they are killed and their
@@ -235,21 +241,21 @@ def _child_done(pid: int, deadline: float) -> bool:
 
 
 def _rendered(func: Callable[_P, _T]) -> Callable[_P, _T]:
-    """``func`` inside :func:`_rendering`: the figures it draws saved at its end, in parallel."""
+    """``func`` inside :func:`rendering`: the figures it draws saved at its end, in parallel."""
 
     @functools.wraps(func)
     def rendered(*args: _P.args, **kwargs: _P.kwargs) -> _T:
-        with _rendering():
+        with rendering():
             return func(*args, **kwargs)
 
     return rendered
 
 
-def _shares(jobs: list[tuple[Figure, Path]], n: int) -> list[list[tuple[Figure, Path]]]:
+def _shares(jobs: list[tuple[Figure, Path, int]], n: int) -> list[list[tuple[Figure, Path, int]]]:
     """``jobs`` in ``n`` shares of about equal drawing time (its axes: ticks and their labels
     are most of it), the largest first, each to the share with the least so far."""
     n = max(1, min(n, len(jobs)))
-    shares: list[list[tuple[Figure, Path]]] = [[] for _ in range(n)]
+    shares: list[list[tuple[Figure, Path, int]]] = [[] for _ in range(n)]
     load = [0] * n
     for job in sorted(jobs, key=lambda j: -len(j[0].axes)):
         i = load.index(min(load))
@@ -642,7 +648,7 @@ def run_plots(
         plot over time.
 
     The figures are saved at the end, shared out among two processes where the machine has
-    two CPUs (:func:`_rendering`).
+    two CPUs (:func:`rendering`).
 
     Returns
     -------

@@ -275,9 +275,21 @@ def write_plots(
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+
+    from hil.results.plots import rendering
 
     (out / PLOTS_DIR).mkdir(exist_ok=True)
+    with rendering():  # the figures saved at its end, shared out among the CPUs
+        return _draw_plots(out, rows, axes, nominal)
+
+
+def _draw_plots(
+    out: Path, rows: Sequence[Mapping[str, Any]], axes: Sequence[Any], nominal: Mapping[str, Any]
+) -> list[tuple[str, str]]:
+    import matplotlib.pyplot as plt
+
+    from hil.results.plots import save_figure
+
     made = []
     figures = [
         c
@@ -291,9 +303,14 @@ def write_plots(
         n = len(figures)
         ncols = min(3, n)
         nrows = math.ceil(n / ncols)
-        fig, grid = plt.subplots(
-            nrows, ncols, figsize=(4.2 * ncols, 2.8 * nrows), squeeze=False, layout="constrained"
-        )
+        # fixed margins, in inches, in place of a layout engine: "constrained" measured every
+        # tick label's box again and was half of the drawing time (14 panels: 1.0 of 1.9 s)
+        w, h = 4.2 * ncols, 2.8 * nrows
+        fig, grid = plt.subplots(nrows, ncols, figsize=(w, h), squeeze=False)
+        fig.subplots_adjust(
+            left=0.75 / w, right=1 - 0.2 / w, bottom=0.55 / h, top=1 - 0.6 / h,
+            wspace=0.3, hspace=0.65,
+        )  # fmt: skip
         others = [b.key for b in axes if b.key != a.key]
         groups: dict[str, list[Mapping[str, Any]]] = {}
         for r in rows:
@@ -322,7 +339,7 @@ def write_plots(
             grid.flat[0].legend(fontsize=6)
         fig.suptitle(f"figures against {a.key} (red x: a target failed)", fontsize=10)
         name = f"{PLOTS_DIR}/against_{a.key.replace('.', '_')}.png"
-        fig.savefig(out / name, dpi=90)
+        save_figure(fig, out / name, dpi=90)
         plt.close(fig)
         made.append((name, f"every figure against {a.key}"))
     if len(axes) >= 2:
@@ -364,7 +381,7 @@ def write_plots(
         ax.set_ylabel(b.key, fontsize=8)
         ax.set_title("pass (green) / fail (red); blank: not run", fontsize=9)
         name = f"{PLOTS_DIR}/pass_fail.png"
-        fig.savefig(out / name, dpi=90)
+        save_figure(fig, out / name, dpi=90)
         plt.close(fig)
         made.append((name, f"pass/fail map of {a.key} and {b.key}"))
     return made

@@ -268,7 +268,7 @@ def test_a_long_line_is_drawn_thinned_keeping_every_spike_and_gap() -> None:
 def test_figures_a_failing_child_was_to_save_are_saved_by_the_parent(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """:func:`hil.results.plots._rendering` with two processes: the forked child's share is
+    """:func:`hil.results.plots.rendering` with two processes: the forked child's share is
     saved again by the parent when the child fails, so every figure is there; none is left as a
     zombie."""
     import os
@@ -293,7 +293,7 @@ def test_figures_a_failing_child_was_to_save_are_saved_by_the_parent(
         real(self, path, **kw)
 
     monkeypatch.setattr(Figure, "savefig", savefig)
-    with plots._rendering(workers=2):
+    with plots.rendering(workers=2):
         for k in range(4):
             fig = Figure(figsize=(2, 2))
             for _ in range(k + 1):
