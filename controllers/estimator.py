@@ -55,7 +55,6 @@ from collections.abc import Sequence
 from typing import Protocol
 
 import numpy as np
-import scipy.linalg
 
 from hil.core.errors import ConfigError
 from plant_emulator.drive import ServoDrive
@@ -266,6 +265,7 @@ class KalmanVelocityEstimator:
     def _set_interval(self, T: float) -> None:
         if T == self._T:
             return
+        import scipy.linalg  # the filterpy backend only, like filterpy: not the fast one's import
         from filterpy.common import Q_discrete_white_noise
 
         self._T = T
@@ -521,6 +521,7 @@ class TorqueInputEstimator(_TorqueInputBase):
         if T == self._T:
             return
         self._T = T
+        import scipy.linalg  # the filterpy backend only, like filterpy
         from filterpy.common import Q_continuous_white_noise
 
         self._kf.F = np.kron(np.eye(self.n), _cv3(T))

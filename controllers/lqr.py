@@ -19,7 +19,6 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-import scipy.linalg
 
 from controllers.base import Commands, Controller, JointStates, PlantInfo, wrap_angle
 from hil.core.errors import ConfigError, ModelError
@@ -144,6 +143,8 @@ def gain(A: FloatArray, B: FloatArray, Q: FloatArray, R: FloatArray) -> FloatArr
         raise ConfigError("lqr.gain: Q must be symmetric positive semi-definite")
     if not np.allclose(R, R.T) or np.min(np.linalg.eigvalsh(R)) <= 0:
         raise ConfigError("lqr.gain: R must be symmetric positive definite")
+    import scipy.linalg  # here, not at the top: a controller without LQR need not load scipy
+
     try:
         P = scipy.linalg.solve_continuous_are(A, B, Q, R)
     except (np.linalg.LinAlgError, ValueError) as err:
