@@ -37,6 +37,9 @@ def _build_parser(argv: Sequence[str]) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="hil", description=__doc__.splitlines()[0] if __doc__ else None
     )
+    # the entry point itself, for a command that runs others in processes forked from its own
+    # (hil run's children: :class:`hil.processes.supervisor.Child`'s ``main``)
+    parser.set_defaults(hil_main=main)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     wanted = next((a for a in argv if not a.startswith("-")), None)
     for name, (module, help_text) in COMMANDS.items():

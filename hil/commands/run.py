@@ -156,6 +156,9 @@ class RunPlan:
     faults: Path | None = None
     #: the emulator applies no fault plan at all, not even the scenario's (the reference run)
     no_faults: bool = False
+    #: ``hil``'s entry point (``hil ARGV...`` in this process), to run a child forked from
+    #: this one (:attr:`main`); None: every child a new interpreter
+    entry_point: Callable[[Any], int] | None = None
 
     def recording_args(self, role: str) -> list[str]:
         """``--rrd RUN_DIR/<role>.rrd --recording-id ID [--viewer URL]``, or nothing."""
@@ -193,6 +196,14 @@ class RunPlan:
             args += ["--bus-config", str(self.bus_config.resolve())]
         return args
 
+    @property
+    def main(self) -> Callable[[Any], int] | None:
+        """How the children may start: in lockstep forked from this process (``hil``'s entry
+        point, :class:`Child`'s ``main``), which saves each the imports made here already; in
+        realtime always a new interpreter: a forked child's first writes to the pages it shares
+        with this process are copy-on-write faults, which must not land in a measured cycle."""
+        return self.entry_point if self.mode == "lockstep" else None
+
     def children(self) -> tuple[Child, Child, Child]:
         """The recorder, the emulator and the controller: ``hil record``, ``hil emulate`` and
         ``hil control`` on the plan's bus, writing into the run directory (its names:
@@ -213,6 +224,7 @@ class RunPlan:
                 *("--process-file", str(out / process_file("recorder"))),
             ],
             out / process_log("recorder"),
+            main=self.main,
             ready_file=out / ready_file("recorder"),
         )
         emulator = Child(
@@ -231,6 +243,7 @@ class RunPlan:
                 *self.recording_args("emulator"),
             ],
             out / process_log("emulator"),
+            main=self.main,
             ready_file=out / ready_file("emulator"),
             waits_for=out / ready_file("recorder"),
         )
@@ -247,6 +260,7 @@ class RunPlan:
                 *self.extra_control,
             ],
             out / process_log("controller"),
+            main=self.main,
             waits_for=out / ready_file("emulator"),
         )
         return recorder, emulator, controller
@@ -362,6 +376,7 @@ def run(args: argparse.Namespace) -> int:
         viewer_url=viewer_url,
         bus_config=args.bus_config,
         faults=args.faults,
+        entry_point=getattr(args, "hil_main", None),
     )
     sup = Supervisor(
         *plan.children(),
@@ -385,7 +400,6 @@ def run(args: argparse.Namespace) -> int:
         ),
         daemon=True,
     )
-    warm.start()
     from hil.processes.clock import process_settings
     from hil.results.rundir import write_json_atomic
 
@@ -400,7 +414,11 @@ def run(args: argparse.Namespace) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
     }
     try:
-        sup.run()
+        # the thread starts once the children are (a child forked beside a thread could
+        # inherit a lock it holds)
+        sup.run(started=warm.start)
+        if warm.ident is None:  # the children did not all start: the thread's work is still due
+            warm.start()
         warm.join()
         phases = {}
         if variant.faults and not args.no_reference and not sup.signals:

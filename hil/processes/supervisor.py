@@ -32,7 +32,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
@@ -151,6 +151,120 @@ def arm_orphan_exit() -> None:
         signal.setitimer(signal.ITIMER_REAL, ORPHAN_EXIT_S)
 
 
+#: the dispositions of the signals ``hil run`` handles, as they were when this module loaded
+#: (before any handler of the run's): what a forked child starts with, as a spawned one would
+_FIRST_SIGNALS = {
+    sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+}
+
+
+def may_fork() -> bool:
+    """Whether a child may be forked from this process rather than spawned: a POSIX system,
+    no other thread of Python in it (a lock one holds would stay held in the child for ever),
+    rerun not loaded (its threads are native, invisible to ``threading``) and no
+    ``HIL_SPAWN=1`` in the environment (every child a fresh interpreter)."""
+    return (
+        hasattr(os, "fork")
+        and threading.active_count() == 1
+        and "rerun" not in sys.modules
+        and os.environ.get(SPAWN_ENV) != "1"
+    )
+
+
+#: ``HIL_SPAWN=1``: the children of ``hil run`` are spawned (a fresh interpreter each), never
+#: forked
+SPAWN_ENV = "HIL_SPAWN"
+
+
+class _Forked:
+    """The :class:`subprocess.Popen` calls :class:`Child` makes, for a forked child."""
+
+    def __init__(self, pid: int) -> None:
+        self.pid = pid
+        self.returncode: int | None = None
+
+    def poll(self) -> int | None:
+        if self.returncode is None:
+            try:
+                done, status = os.waitpid(self.pid, os.WNOHANG)
+            except ChildProcessError:  # reaped elsewhere: its status is lost
+                self.returncode = 255
+                return self.returncode
+            if done:
+                self.returncode = os.waitstatus_to_exitcode(status)
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        delay = 0.0005
+        while self.poll() is None:
+            if deadline is not None and time.monotonic() > deadline:
+                raise subprocess.TimeoutExpired(str(self.pid), timeout or 0.0)
+            time.sleep(delay)
+            delay = min(2 * delay, 0.02)
+        assert self.returncode is not None
+        return self.returncode
+
+    def send_signal(self, sig: int) -> None:
+        if self.poll() is None:
+            os.kill(self.pid, sig)
+
+    def kill(self) -> None:
+        self.send_signal(signal.SIGKILL)
+
+
+def _forked_child(
+    main: Callable[[Sequence[str]], int], args: Sequence[str], title: str, log_fd: int, parent: int
+) -> None:  # pragma: no cover - runs in a forked child
+    """The body of a forked child (:meth:`Child._fork`): never returns."""
+    global _joined
+    code = 1
+    try:
+        os.dup2(log_fd, 1)
+        os.dup2(log_fd, 2)
+        null = os.open(os.devnull, os.O_RDONLY)
+        os.dup2(null, 0)
+        os.close(null)
+        # streams of its own on those descriptors: the parent's may not write to them at all
+        # (a test runner's capture), and a line each reaches the log as it is written
+        sys.stdout = open(1, "w", buffering=1, closefd=False)  # noqa: SIM115
+        sys.stderr = open(2, "w", buffering=1, errors="backslashreplace", closefd=False)  # noqa: SIM115
+        for sig, handler in _FIRST_SIGNALS.items():
+            if handler is not None:
+                signal.signal(sig, handler)
+        _joined = None  # this process's own supervisor is its parent, not the parent's
+        os.environ[SUPERVISOR_ENV] = str(parent)
+        import atexit
+        import logging
+
+        atexit._clear()  # the parent's exit functions are the parent's
+        logging.root.handlers.clear()  # the command sets up its own (setup_logging)
+        sys.argv = [sys.argv[0], *args]
+        with contextlib.suppress(ImportError):  # ps and /proc/PID/cmdline show its command
+            import setproctitle
+
+            setproctitle.setproctitle(title)
+        code = int(main(list(args)) or 0)
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+        if isinstance(exc.code, str):
+            sys.stderr.write(exc.code + "\n")
+    except BaseException:
+        import traceback
+
+        traceback.print_exc()
+        code = 1
+    finally:
+        try:
+            import atexit
+
+            atexit._run_exitfuncs()
+            for stream in (sys.stdout, sys.stderr):
+                stream.flush()
+        finally:
+            os._exit(code)
+
+
 @dataclass
 class Child:
     """One process of the run."""
@@ -163,11 +277,20 @@ class Child:
     #: the file the child's command waits for by itself before its first frame (``--after``):
     #: it is started with the first child, so that its imports and models are ready in time
     waits_for: Path | None = None
-    proc: subprocess.Popen[bytes] | None = None
+    #: the child's command as a function of its arguments (``argv[3:]``, after
+    #: ``python -m hil``): where given and :func:`may_fork`, the child is forked from this
+    #: process and runs it, rather than a new interpreter importing everything again
+    main: Callable[[Sequence[str]], int] | None = None
+    proc: subprocess.Popen[bytes] | _Forked | None = None
     _log_file: IO[bytes] | None = None
+    #: how the child was started: ``fork`` or ``spawn``
+    how: str | None = None
 
     def start(self) -> None:
         self._log_file = self.log.open("wb")
+        if self.main is not None and may_fork():
+            self._fork()
+            return
         # the child joins this process (see join_supervisor): it dies with it; it stays in this
         # process group, no new session, so nothing of the run is cut off from the terminal
         env = {**os.environ, SUPERVISOR_ENV: str(os.getpid())}
@@ -178,6 +301,27 @@ class Child:
             stdin=subprocess.DEVNULL,
             env=env,
         )
+        self.how = "spawn"
+
+    def _fork(self) -> None:
+        """The child as a fork of this process running :attr:`main`, which then needs none of
+        the imports this process has made already (numpy, python-can, canopen, the bench's
+        own: some 0.4 s of CPU a child here). Everything else is as a spawned child's: its
+        output to its log, stdin from /dev/null, the supervisor's pid in its environment (it
+        joins it, :func:`join_supervisor`), the signal dispositions a new interpreter has; its
+        exit status is :attr:`main`'s."""
+        assert self.main is not None
+        assert self._log_file is not None
+        for stream in (sys.stdout, sys.stderr):  # nothing of this process's output twice
+            with contextlib.suppress(Exception):
+                stream.flush()
+        parent = os.getpid()
+        pid = os.fork()
+        if pid == 0:  # pragma: no cover - runs in the child (its exit status is what counts)
+            title = " ".join(self.argv)
+            _forked_child(self.main, self.argv[3:], title, self._log_file.fileno(), parent)
+        self.proc = _Forked(pid)
+        self.how = "fork"
 
     @property
     def pid(self) -> int | None:
@@ -353,7 +497,8 @@ class Supervisor:
     Attributes after :meth:`run`: ``failure`` (None, or a sentence naming what failed),
     ``exit_codes`` (role -> status) and ``timeline`` (event -> Unix time: ``started``,
     ``recorder_ready``, ``emulator_ready``, ``controller_started``, ``controller_exited``,
-    ``stopped``; those the run reached), written into run.json too.
+    ``stopped``; those the run reached), written into run.json too, with ``started_as`` (role
+    -> ``fork`` or ``spawn``, :meth:`Child.start`).
     """
 
     def __init__(
@@ -443,8 +588,10 @@ class Supervisor:
         except (OSError, ValueError):
             return None
 
-    def run(self) -> bool:
-        """Run to the end or to the first failure; True when everything went well."""
+    def run(self, started: Callable[[], None] | None = None) -> bool:
+        """Run to the end or to the first failure; True when everything went well.
+        ``started`` is called once the children that start at once are started (and then
+        ready or not), before the run is watched."""
         self.write_run_json()
         for f in self._flags():
             f.unlink(missing_ok=True)
@@ -454,6 +601,9 @@ class Supervisor:
             for child in (self.emulator, self.controller):
                 if child.waits_for is not None:  # it waits for the one before by itself
                     child.start()
+            if started is not None:
+                started()
+                started = None
             self._wait_ready(self.recorder)
             self._mark("recorder_ready")
             if self.emulator.proc is None:
@@ -487,7 +637,10 @@ class Supervisor:
                         )
                         break
             self.write_run_json(
-                failure=self.failure, exit_codes=self.exit_codes, timeline=self.timeline
+                failure=self.failure,
+                exit_codes=self.exit_codes,
+                timeline=self.timeline,
+                started_as={c.role: c.how for c in self.children},
             )
         return self.failure is None
 

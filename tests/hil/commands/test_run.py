@@ -219,7 +219,8 @@ def test_user_controller_from_a_file(tmp_path: Path) -> None:
 def _pid_of(role: str, out: Path) -> int | None:
     for cmd in Path("/proc").glob("[0-9]*/cmdline"):
         try:
-            argv = cmd.read_bytes().split(b"\0")
+            # NUL-separated, or one title (a forked child's, set by setproctitle)
+            argv = cmd.read_bytes().replace(b"\0", b" ").split()
         except OSError:
             continue
         if role.encode() in argv and str(out).encode() in b" ".join(argv):

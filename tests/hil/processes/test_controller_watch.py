@@ -362,7 +362,7 @@ def test_sigstop_of_the_controller_in_realtime(tmp_path: Path) -> None:
         pid = next(
             p
             for p in _run_pids(out)
-            if b"control" in Path(f"/proc/{p}/cmdline").read_bytes().split(b"\0")
+            if b"control" in Path(f"/proc/{p}/cmdline").read_bytes().replace(b"\0", b" ").split()
         )
         os.kill(pid, signal.SIGSTOP)
         time.sleep(0.5)
