@@ -42,12 +42,14 @@ from hil.core.errors import HilError
 __all__ = [
     "ORPHAN_EXIT_S",
     "REALTIME_LOCK",
+    "SPAWN_ENV",
     "SUPERVISOR_ENV",
     "Child",
     "ControllerStalls",
     "Supervisor",
     "arm_orphan_exit",
     "join_supervisor",
+    "may_fork",
     "realtime_lock",
     "supervised",
     "supervisor_gone",
@@ -158,6 +160,11 @@ _FIRST_SIGNALS = {
 }
 
 
+#: ``HIL_SPAWN=1``: the children of ``hil run`` are spawned (a fresh interpreter each), never
+#: forked
+SPAWN_ENV = "HIL_SPAWN"
+
+
 def may_fork() -> bool:
     """Whether a child may be forked from this process rather than spawned: a POSIX system,
     no other thread of Python in it (a lock one holds would stay held in the child for ever),
@@ -169,11 +176,6 @@ def may_fork() -> bool:
         and "rerun" not in sys.modules
         and os.environ.get(SPAWN_ENV) != "1"
     )
-
-
-#: ``HIL_SPAWN=1``: the children of ``hil run`` are spawned (a fresh interpreter each), never
-#: forked
-SPAWN_ENV = "HIL_SPAWN"
 
 
 class _Forked:
