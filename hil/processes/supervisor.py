@@ -166,12 +166,13 @@ SPAWN_ENV = "HIL_SPAWN"
 
 
 def may_fork() -> bool:
-    """Whether a child may be forked from this process rather than spawned: a POSIX system,
-    no other thread of Python in it (a lock one holds would stay held in the child for ever),
-    rerun not loaded (its threads are native, invisible to ``threading``) and no
-    ``HIL_SPAWN=1`` in the environment (every child a fresh interpreter)."""
+    """Whether a child may be forked from this process rather than spawned: Linux (macOS's
+    system libraries are not safe to use after a fork without exec), no other thread of Python
+    in this process (a lock one holds would stay held in the child for ever), rerun not loaded
+    (its threads are native, invisible to ``threading``) and no ``HIL_SPAWN=1`` in the
+    environment (every child a fresh interpreter)."""
     return (
-        hasattr(os, "fork")
+        sys.platform == "linux"
         and threading.active_count() == 1
         and "rerun" not in sys.modules
         and os.environ.get(SPAWN_ENV) != "1"
