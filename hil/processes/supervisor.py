@@ -23,15 +23,18 @@ kills the children at once; the report is written either way).
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import ctypes
 import json
+import logging
 import os
 import signal
 import subprocess
 import sys
 import threading
 import time
+import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -237,9 +240,6 @@ def _forked_child(
                 signal.signal(sig, handler)
         _joined = None  # this process's own supervisor is its parent, not the parent's
         os.environ[SUPERVISOR_ENV] = str(parent)
-        import atexit
-        import logging
-
         atexit._clear()  # the parent's exit functions are the parent's
         logging.root.handlers.clear()  # the command sets up its own (setup_logging)
         sys.argv = [sys.argv[0], *args]
@@ -253,14 +253,10 @@ def _forked_child(
         if isinstance(exc.code, str):
             sys.stderr.write(exc.code + "\n")
     except BaseException:
-        import traceback
-
         traceback.print_exc()
         code = 1
     finally:
         try:
-            import atexit
-
             atexit._run_exitfuncs()
             for stream in (sys.stdout, sys.stderr):
                 stream.flush()
@@ -286,8 +282,6 @@ class Child:
     main: Callable[[Sequence[str]], int] | None = None
     proc: subprocess.Popen[bytes] | _Forked | None = None
     _log_file: IO[bytes] | None = None
-    #: how the child was started: ``fork`` or ``spawn``
-    how: str | None = None
 
     def start(self) -> None:
         self._log_file = self.log.open("wb")
@@ -304,7 +298,6 @@ class Child:
             stdin=subprocess.DEVNULL,
             env=env,
         )
-        self.how = "spawn"
 
     def _fork(self) -> None:
         """The child as a fork of this process running :attr:`main`, which then needs none of
@@ -324,7 +317,13 @@ class Child:
             title = " ".join(self.argv)
             _forked_child(self.main, self.argv[3:], title, self._log_file.fileno(), parent)
         self.proc = _Forked(pid)
-        self.how = "fork"
+
+    @property
+    def how(self) -> str | None:
+        """How the child was started: ``fork`` or ``spawn`` (None: not yet)."""
+        if self.proc is None:
+            return None
+        return "fork" if isinstance(self.proc, _Forked) else "spawn"
 
     @property
     def pid(self) -> int | None:
