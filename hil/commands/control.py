@@ -195,6 +195,8 @@ def _control(
     bus_config = bus_config_of(args, scenario)
     ids = NodeIds.for_mechanism(bus_config, mech.joint_names, mech.actuated, mech.passive)
     status = 0
+    if args.rrd or args.viewer:  # rerun loads (0.4 s) while the nodes start, not after
+        import hil.results.rerun_recording  # noqa: F401
     if not wait_for_file(args.after, stop):  # stopped before it was let go: nothing ran
         return 0
     with open_bus(spec) as bus:

@@ -21,7 +21,7 @@ built on (the scenario's plant); a scenario's own design table can take its plac
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -33,6 +33,7 @@ from drives.objects import CLOCK_MODE_INDEX, CLOCK_MODES
 from hil.core.errors import BusTimeoutError, HilError
 from hil.processes.bus_plan import BusPlan
 from hil.processes.drive_data import drive_parameters
+from hil.transport.bus_load import wire_bits
 from plant_emulator.plant import CoupledPlant
 
 __all__ = [
@@ -49,8 +50,14 @@ __all__ = [
 ]
 
 _U8, _U16, _U32, _I8 = 0x0005, 0x0006, 0x0007, 0x0002
-#: how long the scan waits for the nodes' answers (s)
+#: the most the scan waits for the nodes' answers (s): all of it where an expected node is silent
 SCAN_WAIT_S = 0.3
+#: a node's time to answer the scan's SDO request, beyond the requests' own wire time (s)
+SCAN_ANSWER_S = 0.02
+#: the most the scan waits for the expected nodes' boot-ups after its NMT reset (s)
+BOOT_WAIT_S = 0.05
+#: how often the scan looks whether its answers are in (s)
+_SCAN_POLL_S = 0.002
 #: relative tolerance of the gear ratio and the encoder resolution
 RATIO_TOL = 1e-6
 
@@ -144,15 +151,56 @@ def expected_nodes(
     return Expected(tuple(drives), (encoder_cpr,) * n_enc, mode, tuple(ids[n_act:]))
 
 
-def scan(network: canopen.Network, master: int) -> list[int]:
-    """NMT reset communication to all nodes, then canopen's node scan: the ids that answer."""
+def scan(
+    network: canopen.Network,
+    master: int,
+    expected: Sequence[int] = (),
+    *,
+    bitrate: float = 1e6,
+) -> list[int]:
+    """NMT reset communication to all nodes, then canopen's node scan: the ids that answer.
+
+    The scan waits for what it needs, not a fixed time: for the boot-ups of the ``expected``
+    nodes after the reset (a node that has not booted answers no SDO; at most
+    :data:`BOOT_WAIT_S`), then for the answers to the 127 requests until every expected node has
+    answered and :data:`SCAN_ANSWER_S` has passed since the last request was on the wire (its
+    wire time at ``bitrate``, bit/s, or its hand-over to the bus, the later), so that a node the
+    scenario does not have answers in that time too; at most
+    :data:`SCAN_WAIT_S` (all of it where an expected node does not answer).
+    """
     assert network.bus is not None  # connected
-    network.bus.send(nmt_message(NmtCommand.RESET_COMMUNICATION, ALL_NODES))
-    time.sleep(0.05)  # the boot-ups: a stopped node answers no SDO
+    want = {n for n in expected if n != master}
+    booted: set[int] = set()
+
+    def boot_up(can_id: int, data: bytearray, timestamp: float) -> None:
+        if len(data) == 1 and data[0] == 0:  # a boot-up, not a heartbeat
+            booted.add(can_id - 0x700)
+
+    for n in want:
+        network.subscribe(0x700 + n, boot_up)
+    try:
+        t0 = time.monotonic()
+        network.bus.send(nmt_message(NmtCommand.RESET_COMMUNICATION, ALL_NODES))
+        _wait(lambda: want <= booted, t0, t0 + BOOT_WAIT_S)
+    finally:
+        for n in want:
+            network.unsubscribe(0x700 + n, boot_up)
     network.scanner.reset()
+    t1 = time.monotonic()
     network.scanner.search()
-    time.sleep(SCAN_WAIT_S)
+    # the requests are on the wire by the later of their wire time and their hand-over
+    sent = max(t1 + 127 * wire_bits(0x67F, bytes(8), False) / bitrate, time.monotonic())
+    _wait(lambda: want <= set(network.scanner.nodes), sent + SCAN_ANSWER_S, t1 + SCAN_WAIT_S)
     return sorted(n for n in network.scanner.nodes if n != master)
+
+
+def _wait(done: Callable[[], bool], t_min: float, t_max: float) -> None:
+    """Until ``done()`` from monotonic time ``t_min`` on, or until ``t_max``."""
+    while True:
+        now = time.monotonic()
+        if now >= t_max or (now >= t_min and done()):
+            return
+        time.sleep(min(_SCAN_POLL_S, max(0.0, t_max - now)))
 
 
 def compare(
@@ -172,7 +220,7 @@ def compare(
     ProtocolError
         An SDO abort on a mandatory object.
     """
-    found = scan(network, plan.nodes.master)
+    found = scan(network, plan.nodes.master, plan.nodes.all, bitrate=plan.bus.bitrate)
     want = list(plan.nodes.all)
     rows = [
         Row(

@@ -9,6 +9,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import can
 import canopen
 import pytest
 
@@ -17,20 +18,34 @@ from drives.device import Cia402Drive
 from drives.objects import CLOCK_MODE_INDEX
 from hil.core.config import load_scenario
 from hil.processes.bus_plan import BusPlan, NodeIds
-from hil.processes.drive_check import compare, expected_nodes, format_table, mismatches
+from hil.processes.drive_check import (
+    SCAN_ANSWER_S,
+    SCAN_WAIT_S,
+    compare,
+    expected_nodes,
+    format_table,
+    mismatches,
+    scan,
+)
 from hil.processes.drive_data import drive_parameters
 from hil.testing import eds_without
-from hil.transport.bus import open_bus
+from hil.transport.bus import BusSpec, open_bus
 from plant_emulator.build import build_plant
 
 from .conftest import MOTOR_STEP, spec_of
 
 
 @pytest.fixture
-def network(tmp_path: Path) -> Iterator[canopen.Network]:
+def lean_spec() -> BusSpec:
+    """The fresh loopback bus of :func:`network` (a third bus object may join it)."""
+    return spec_of("loopback")
+
+
+@pytest.fixture
+def network(tmp_path: Path, lean_spec: BusSpec) -> Iterator[canopen.Network]:
     """canopen's Network on one end of a fresh loopback bus, a lean drive (node 1, the motor
     step's data sheet but no 0x6091 / 0x608F) served on the other end."""
-    spec = spec_of("loopback")
+    spec = lean_spec
     device_bus = open_bus(spec)
     design = build_plant(load_scenario(MOTOR_STEP).variants[0].plant)
     params = {
@@ -87,3 +102,45 @@ def test_absent_gear_ratio_and_resolution_are_taken_from_the_scenario(
     assert scaling.gear_ratio == expected.drives[0].gear_ratio
     assert scaling.increments_per_rev == design.drives[0].encoder_cpr
     assert len(scaling.absent) == 2
+
+
+def test_the_scan_waits_for_the_expected_nodes_not_a_fixed_time(
+    network: canopen.Network,
+) -> None:
+    """Every expected node answered: the scan ends once the requests' wire time and a node's
+    answer time have passed, well before its longest wait; one that does not answer is waited
+    for the whole of it, and the one that does is still found."""
+    t0 = time.monotonic()
+    assert scan(network, 127, [1]) == [1]
+    quick = time.monotonic() - t0
+    t0 = time.monotonic()
+    assert scan(network, 127, [1, 5]) == [1]
+    silent = time.monotonic() - t0
+    assert quick < SCAN_WAIT_S < silent  # the fixed waits took BOOT_WAIT_S + SCAN_WAIT_S always
+
+
+def test_a_node_the_scenario_lacks_is_found_when_it_answers_after_the_expected(
+    network: canopen.Network, lean_spec: BusSpec
+) -> None:
+    """A third node (node 120, a bus object of its own) answers the scan's request half of
+    :data:`SCAN_ANSWER_S` after it comes, after the expected drive has: the scan still waits long
+    enough to find it."""
+    third = open_bus(lean_spec)
+    stop = threading.Event()
+
+    def answer() -> None:  # an SDO abort to the scan's upload of 0x1000
+        while not stop.is_set():
+            msg = third.recv(0.005)
+            if msg is not None and msg.arbitration_id == 0x678:
+                time.sleep(SCAN_ANSWER_S / 2)
+                abort = bytes([0x80, 0x00, 0x10, 0x00]) + (0x06020000).to_bytes(4, "little")
+                third.send(can.Message(arbitration_id=0x5F8, data=abort, is_extended_id=False))
+
+    thread = threading.Thread(target=answer, daemon=True)
+    thread.start()
+    try:
+        assert scan(network, 127, [1]) == [1, 120]
+    finally:
+        stop.set()
+        thread.join(5.0)
+        third.shutdown()
