@@ -195,6 +195,12 @@ def record(
             if msg is not None and is_end_of_cycle(msg):
                 continue  # lockstep's end of a SYNC's burst: not drive traffic, not in the log
             if msg is not None:
+                # and the CPU back after each frame: in lockstep the two processes of the cycle
+                # poll the bus on both cores, so the recorder runs when one of them yields, and
+                # a batch of 4 ms of frames read at once (some 300 us) held the core of the one
+                # whose frame had come. A 10 s gymnast loop: 6.4-8.2 s -> 5.4-5.8 s (three runs
+                # each, side by side, this 2-core VM). Realtime's processes preempt it anyway.
+                os.sched_yield()
                 msg.channel = None
                 writer.on_message_received(msg)
                 frames += 1
