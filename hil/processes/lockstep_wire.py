@@ -212,7 +212,7 @@ class LockstepWire:
                 ready_of[node] = ready
             timed.append((ready, self._seq, msg))
             self._seq += 1
-        timed.sort(key=lambda r: (r[0], r[1]))
+        timed.sort()  # by (ready, seq): seq is unique, so no frame is ever compared
         busy = start
         arrivals = list(self._pending)
         self._pending = []
@@ -243,7 +243,7 @@ class LockstepWire:
         self._busy = busy
         missing |= self._starved_tpdo
         self._starved_tpdo = False
-        arrivals.sort(key=lambda r: (r[0], r[1]))
+        arrivals.sort()  # by (arrival, seq), likewise
         in_cycle: list[can.Message] = []
         late: list[can.Message] = []
         read_end = start

@@ -75,8 +75,45 @@ def _stuff_table() -> tuple[int, ...]:
     return tuple(out)
 
 
+def _crc15_lead_table() -> tuple[tuple[int, ...], ...]:
+    """The CRC-15 register after the first ``k`` bits (``k`` < 8) from 0, for every value ``v``
+    of them: ``table[k][v]`` (what the byte-wise update cannot take: the bits before the last
+    whole bytes)."""
+    out = []
+    for k in range(8):
+        row = []
+        for v in range(1 << k):
+            crc = 0
+            for i in range(k - 1, -1, -1):
+                feedback = ((v >> i) & 1) ^ ((crc >> 14) & 1)
+                crc = (crc << 1) & 0x7FFF
+                if feedback:
+                    crc ^= CRC15_POLYNOMIAL
+            row.append(crc)
+        out.append(tuple(row))
+    return tuple(out)
+
+
+def _stuff_lead_table() -> tuple[tuple[tuple[int, int], ...], ...]:
+    """The stuffing state and the stuff bits after the first ``k`` bits (``k`` < 8) from the
+    start, for every value ``v`` of them: ``table[k][v]``."""
+    out = []
+    for k in range(8):
+        row = []
+        for v in range(1 << k):
+            state, stuffed = _STUFF_START, 0
+            for i in range(k - 1, -1, -1):
+                state, c = _stuff_bit(state, (v >> i) & 1)
+                stuffed += c
+            row.append((state, stuffed))
+        out.append(tuple(row))
+    return tuple(out)
+
+
 _CRC15_TABLE = _crc15_table()
 _STUFF_TABLE = _stuff_table()
+_CRC15_LEAD = _crc15_lead_table()
+_STUFF_LEAD = _stuff_lead_table()
 #: CRC delimiter, ACK slot and delimiter, EOF, and the interframe space: never stuffed
 _CLASSIC_TAIL_BITS = 1 + 1 + 1 + 7 + INTERFRAME_SPACE_BITS
 
@@ -100,24 +137,17 @@ def wire_bits(arbitration_id: int, data: bytes, extended: bool) -> int:
         header = arbitration_id << 7
         n = 19 + 8 * n_data
     message = (header | n_data) << (8 * n_data) | int.from_bytes(data, "big")
-    # CRC-15: the bits before the last whole bytes one by one, then byte by byte
+    # CRC-15: the bits before the last whole bytes through a table of their own, then byte by
+    # byte (the lead bits one by one in Python were a third of the time: 5.0 us a frame)
     lead = n % 8
-    crc = 0
-    for i in range(n - 1, n - 1 - lead, -1):
-        feedback = ((message >> i) & 1) ^ ((crc >> 14) & 1)
-        crc = (crc << 1) & 0x7FFF
-        if feedback:
-            crc ^= CRC15_POLYNOMIAL
+    crc = _CRC15_LEAD[lead][message >> (n - lead)]
     crc_table = _CRC15_TABLE
     for byte in (message & ((1 << (n - lead)) - 1)).to_bytes((n - lead) // 8, "big"):
         crc = ((crc << 8) & 0x7FFF) ^ crc_table[((crc >> 7) & 0xFF) ^ byte]
     # bit stuffing from SOF to the CRC's last bit, likewise
     region, m = message << 15 | crc, n + 15
     lead = m % 8
-    state, stuffed = _STUFF_START, 0
-    for i in range(m - 1, m - 1 - lead, -1):
-        state, c = _stuff_bit(state, (region >> i) & 1)
-        stuffed += c
+    state, stuffed = _STUFF_LEAD[lead][region >> (m - lead)]
     stuff_table = _STUFF_TABLE
     for byte in (region & ((1 << (m - lead)) - 1)).to_bytes((m - lead) // 8, "big"):
         entry = stuff_table[state << 8 | byte]
