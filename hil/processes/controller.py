@@ -65,6 +65,7 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -245,6 +246,8 @@ class _LoopState:
     ideal: float = 0.0
     t_sync: float = 0.0
     t_last: float = 0.0
+    #: lockstep: the next cycle's SYNC went with this cycle's RPDOs, at (wall, monotonic) s
+    synced: tuple[float, float] | None = None
     got: int = 0
     prev_sync: float | None = None
 
@@ -521,7 +524,7 @@ class ControllerProcess:
         self.loop_started_at = time.time()
         next_progress = t_loop0
         for k in range(self.cycles):
-            if stop.is_set():
+            if stop.is_set() and s.synced is None:  # a cycle whose SYNC is out is finished
                 break
             self._read(s, k, stop)
             if stop.is_set():
@@ -532,7 +535,18 @@ class ControllerProcess:
                 out = replace(out, torque=np.zeros(len(s.permille)))
             elif self._recovering:
                 out = self._recover(s, k, out)
-            t_rpdo = self._write(s, out)
+            # lockstep: the next SYNC goes with the RPDOs, so the emulator serves it while this
+            # process records the cycle (once the RPDOs are out, the cycle's time belongs to
+            # the next SYNC: same frames, in the same order, in one datagram on loopback);
+            # not while a drive recovers (its configuration may be written between cycles)
+            then_sync = (
+                not s.realtime
+                and stopping is None
+                and not self._recovering
+                and k + 1 < self.cycles
+                and not stop.is_set()
+            )
+            t_rpdo = self._write(s, out, then_sync=then_sync, k=k)
             self._record(s, k, out, t_rpdo)
             self.cycles_done = k + 1
             if self._recovering:
@@ -643,10 +657,13 @@ class ControllerProcess:
                     while (late := bus.recv(timeout=0.0)) is not None:
                         watch(late)
         prev_seen = set(seen)
-        t_sync_wall = time.time()
-        t_sync = time.monotonic()
+        if s.synced is not None:  # lockstep: sent with the RPDOs of the cycle before
+            (t_sync_wall, t_sync), s.synced = s.synced, None
+        else:
+            t_sync_wall = time.time()
+            t_sync = time.monotonic()
+            self._send_sync(k % s.hb_every == s.hb_phase)
         self._prev_sync_wall = t_sync_wall if wall_stamps else None
-        self._send_sync(k % s.hb_every == s.hb_phase)
         drive_of, encoder_of = self._drive_of, self._encoder_of
         size_of, lost = self._size_of, s.lost
         drives, encoders = self.drives, self.encoders
@@ -789,9 +806,13 @@ class ControllerProcess:
         s.controlword = COMMAND_CONTROLWORD[Command.QUICK_STOP]
         return self._new[0]
 
-    def _write(self, s: _LoopState, out: CycleOutput) -> float:
+    def _write(
+        self, s: _LoopState, out: CycleOutput, *, then_sync: bool = False, k: int = 0
+    ) -> float:
         """The cycle's RPDOs: each torque command (N·m) quantised to per mille of the drive's
-        rated torque and clamped to its 0x6072; returns when the last was sent (monotonic s)."""
+        rated torque and clamped to its 0x6072; returns when the last was sent (monotonic s).
+        ``then_sync`` (lockstep): cycle ``k + 1``'s SYNC (and the master's heartbeat, where it
+        goes with it) right after them, in the same burst (``s.synced``)."""
         torque, nm_pm, limits, permille = out.torque, s.nm_pm, s.limits, s.permille
         for i in range(len(permille)):
             try:  # no check per drive per cycle: round() itself refuses NaN and inf
@@ -802,10 +823,14 @@ class ControllerProcess:
                     f"{self.ids.drives[i]} is {torque[i]} (not finite): the loop diverged"
                 ) from None
             permille[i] = max(-limits[i], min(limits[i], pm))
+        then: list[can.Message] = []
+        if then_sync:
+            then = [SYNC, self._heartbeat] if (k + 1) % s.hb_every == s.hb_phase else [SYNC]
+            s.synced = (time.time(), time.monotonic())
         if s.controlwords is None:
-            self._send_rpdos(s.controlword, permille)
+            self._send_rpdos(s.controlword, permille, then)
         else:
-            self._send_rpdos_each(s.controlwords, permille)
+            self._send_rpdos_each(s.controlwords, permille, then)
         return time.monotonic()
 
     # -- on_fault = "recover" ------------------------------------------------------------------
@@ -921,12 +946,18 @@ class ControllerProcess:
             network.notifier.stop(1.0)
             network.notifier = None
 
-    def _send_rpdos_each(self, controlwords: list[int], permille: list[int]) -> None:
-        """Every drive's RPDOs: its own controlword and its target torque (per mille)."""
+    def _send_rpdos_each(
+        self, controlwords: list[int], permille: list[int], then: Sequence[can.Message] = ()
+    ) -> None:
+        """Every drive's RPDOs: its own controlword and its target torque (per mille); then
+        the frames ``then``, in the same burst."""
         self._send_frames(
             [
-                c.encode_rpdo(Setpoint(controlword=cw, target_torque=pm))
-                for c, cw, pm in zip(self.drives, controlwords, permille, strict=True)
+                *(
+                    c.encode_rpdo(Setpoint(controlword=cw, target_torque=pm))
+                    for c, cw, pm in zip(self.drives, controlwords, permille, strict=True)
+                ),
+                *then,
             ]
         )
 
@@ -977,12 +1008,18 @@ class ControllerProcess:
         else:
             self.bus.send(SYNC)
 
-    def _send_rpdos(self, controlword: int, permille: list[int]) -> None:
-        """Every drive's RPDOs: ``controlword`` and its target torque (per mille of 0x6076)."""
+    def _send_rpdos(
+        self, controlword: int, permille: list[int], then: Sequence[can.Message] = ()
+    ) -> None:
+        """Every drive's RPDOs: ``controlword`` and its target torque (per mille of 0x6076);
+        then the frames ``then``, in the same burst."""
         self._send_frames(
             [
-                c.encode_rpdo(Setpoint(controlword=controlword, target_torque=pm))
-                for c, pm in zip(self.drives, permille, strict=True)
+                *(
+                    c.encode_rpdo(Setpoint(controlword=controlword, target_torque=pm))
+                    for c, pm in zip(self.drives, permille, strict=True)
+                ),
+                *then,
             ]
         )
 
