@@ -67,8 +67,11 @@ from __future__ import annotations
 import collections
 import contextlib
 import errno
+import functools
 import hashlib
 import itertools
+import logging
+import math
 import os
 import re
 import select
@@ -114,6 +117,11 @@ _BURST_FRAME = struct.Struct("!IBBB")  # CAN-ID, flags, DLC, data length; the da
 MAX_BURST = 64
 _EXTENDED, _REMOTE, _ERROR, _FD, _BRS, _ESI = 1, 2, 4, 8, 16, 32
 _MAX_DATAGRAM = _HEADER.size + MAX_BURST * (_BURST_FRAME.size + 64)
+
+#: whether python-can logs every frame received (``can.bus``'s logger at its receive level)
+_RECV_LOG_ON = functools.partial(
+    logging.getLogger("can.bus").isEnabledFor, can.BusABC.RECV_LOGGING_LEVEL
+)
 
 # Linux socket options the socket module does not name.
 _SO_TIMESTAMPNS = 35
@@ -409,6 +417,20 @@ class LoopbackBus(can.BusABC):
 
     def _checked_flags(self, msg: can.Message) -> int:
         """``msg``'s flags byte, after python-can's checks of it (and FD on this bus)."""
+        if not (
+            msg.is_extended_id
+            or msg.is_remote_frame
+            or msg.is_error_frame
+            or msg.is_fd
+            or msg.bitrate_switch
+            or msg.error_state_indicator
+        ) and (
+            0 <= msg.arbitration_id < 0x800
+            and 0 <= msg.dlc <= 8
+            and msg.dlc == len(msg.data)
+            and 0.0 <= msg.timestamp < math.inf
+        ):  # a classical 11-bit data frame that Message._check passes: its checks, inline
+            return 0  # (0.8 us a frame less)
         if msg.is_fd and not self._fd:
             raise can.CanOperationError(
                 f"{self.channel_info}: CAN FD frame on a bus opened fd=False"
@@ -442,6 +464,17 @@ class LoopbackBus(can.BusABC):
                 raise can.CanOperationError(f"{self.channel_info}: send failed: {err}") from err
 
     # -- receiving ----------------------------------------------------------------------------
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """:meth:`can.BusABC.recv`; the rest of a burst already read, with no filter set and
+        python-can's receive logging off, is handed out at once (``BusABC.recv``'s clock, loop
+        and log call cost 0.55 us a frame, timeit; a lockstep cycle reads some 10 frames on its
+        critical path)."""
+        queued = self._queued
+        if queued and self._filters is None and not _RECV_LOG_ON():
+            self._received += 1
+            return queued.popleft()
+        return super().recv(timeout)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         queued = self._queued
@@ -548,6 +581,18 @@ class LoopbackBus(can.BusABC):
     def _message(
         self, timestamp: float, can_id: int, flags: int, dlc: int, data: bytes, own: bool
     ) -> can.Message | None:
+        if not flags and can_id < 0x800 and dlc == len(data) <= 8:
+            # a classical 11-bit data frame (a timestamp of the kernel's or the wall clock):
+            # everything Message._check would pass, so it is not run (2.1 -> 1.2 us a frame)
+            return can.Message(
+                timestamp=timestamp,
+                arbitration_id=can_id,
+                is_extended_id=False,
+                dlc=dlc,
+                data=data,
+                is_rx=not own,
+                check=False,
+            )
         try:
             msg = can.Message(
                 timestamp=timestamp,
