@@ -159,8 +159,11 @@ def _thin(t: Any, y: Any) -> tuple[Any, Any]:
     return t[idx], y[idx]
 
 
-#: figures drawn and not saved yet (:func:`rendering`: saved together, in parallel), with their dpi
-_PENDING: list[list[tuple[Figure, Path, int]]] = []
+#: a figure drawn and not saved yet, with its path and dpi; or a figure still to draw and save
+#: (:func:`draw_later`: the drawing function with its arguments, and the figure's axes)
+_Job = tuple[Figure, Path, int] | tuple[Callable[[], object], int]
+#: what :func:`rendering` saves (and draws) at its end, together, in parallel
+_PENDING: list[list[_Job]] = []
 
 
 def _save(fig: Figure, path: Path, title: str) -> None:
@@ -179,17 +182,44 @@ def save_figure(fig: Figure, path: Path, dpi: int = DPI) -> None:
     fig.savefig(path, dpi=dpi)
 
 
+def draw_later(axes: int, draw: Callable[..., object], *args: Any, **kwargs: Any) -> None:
+    """``draw(*args, **kwargs)`` (a plot function: it draws a figure of about ``axes`` axes and
+    saves it), now or, inside :func:`rendering`, when that ends: then the drawing itself is
+    shared out among the processes too, not only the saving (building a figure's artists was
+    0.4 s of the seven plots of a gymnast run, serial, before the saving in parallel)."""
+    if _PENDING:
+        _PENDING[-1].append((functools.partial(draw, *args, **kwargs), axes))
+        return
+    draw(*args, **kwargs)
+
+
+def _do(jobs: list[_Job]) -> None:
+    """Save each figure, draw (and save) each drawing, here and now."""
+    held = _PENDING[:]  # a drawing's save_figure saves at once, not into an outer rendering
+    _PENDING.clear()
+    try:
+        for job in jobs:
+            if len(job) == 3:
+                fig, path, dpi = job
+                fig.savefig(path, dpi=dpi)
+            else:
+                job[0]()
+    finally:
+        _PENDING[:] = held
+
+
 @contextlib.contextmanager
 def rendering(workers: int | None = None) -> Iterator[None]:
-    """Save the figures :func:`save_figure` gets inside it at its end, shared out among ``workers``
-    processes (default: the CPUs this process may run on, at most 2).
+    """Save the figures :func:`save_figure` gets inside it at its end, and draw those
+    :func:`draw_later` gets, shared out among ``workers`` processes (default: the CPUs this
+    process may run on, at most 2).
 
-    Drawing a figure (``savefig``: ticks, text, lines rasterised by Agg) is most of a plot's
-    time and holds the GIL, so threads would not help: the figures are shared out between this
-    process and forked children, each saving its share (the heaviest first, by axes). A child
-    that fails leaves its share to this process, which saves it again (its error, if any, is
-    then raised here): no plot is lost to a child. Without ``os.fork`` (or one CPU), the figures
-    are saved here one after the other."""
+    Drawing a figure (its artists, then ``savefig``: ticks, text, lines rasterised by Agg) is
+    most of a plot's time and holds the GIL, so threads would not help: the figures are shared
+    out between this process and forked children, each drawing and saving its share (the
+    heaviest first, by axes). A child that fails leaves its share to this process, which does it
+    again (its error, if any, is then raised here): no plot is lost to a child. Without
+    ``os.fork`` (or one CPU), everything is done here one after the other."""
     _PENDING.append([])
     try:
         yield
@@ -198,27 +228,24 @@ def rendering(workers: int | None = None) -> Iterator[None]:
     if workers is None:
         workers = min(2, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
     shares = _shares(jobs, workers if hasattr(os, "fork") else 1)
-    children: list[tuple[int, list[tuple[Figure, Path, int]]]] = []
+    children: list[tuple[int, list[_Job]]] = []
     for share in shares[1:]:
         with warnings.catch_warnings():  # 3.12+ warns of fork beside threads (rerun's): the
-            warnings.simplefilter("ignore", DeprecationWarning)  # child only saves, then exits
+            warnings.simplefilter("ignore", DeprecationWarning)  # child only draws, then exits
             pid = os.fork()
         if pid == 0:  # pragma: no cover - the child's exit status is what the parent sees
             status = 1
             try:
-                for fig, path, dpi in share:
-                    fig.savefig(path, dpi=dpi)
+                _do(share)
                 status = 0
             finally:
                 os._exit(status)
         children.append((pid, share))
-    for fig, path, dpi in shares[0] if shares else []:
-        fig.savefig(path, dpi=dpi)
+    _do(shares[0] if shares else [])
     deadline = time.monotonic() + _CHILD_TIMEOUT_S
     for pid, share in children:
         if not _child_done(pid, deadline):
-            for fig, path, dpi in share:
-                fig.savefig(path, dpi=dpi)
+            _do(share)
 
 
 #: how long the figures' children may take, all together (s): then they are killed and their
@@ -251,16 +278,21 @@ def _rendered(func: Callable[_P, _T]) -> Callable[_P, _T]:
     return rendered
 
 
-def _shares(jobs: list[tuple[Figure, Path, int]], n: int) -> list[list[tuple[Figure, Path, int]]]:
+def _axes(job: _Job) -> int:
+    """A job's axes: its figure's, or those its drawing will have."""
+    return len(job[0].axes) if len(job) == 3 else job[1]
+
+
+def _shares(jobs: list[_Job], n: int) -> list[list[_Job]]:
     """``jobs`` in ``n`` shares of about equal drawing time (its axes: ticks and their labels
     are most of it), the largest first, each to the share with the least so far."""
     n = max(1, min(n, len(jobs)))
-    shares: list[list[tuple[Figure, Path, int]]] = [[] for _ in range(n)]
+    shares: list[list[_Job]] = [[] for _ in range(n)]
     load = [0] * n
-    for job in sorted(jobs, key=lambda j: -len(j[0].axes)):
+    for job in sorted(jobs, key=lambda j: -_axes(j)):
         i = load.index(min(load))
         shares[i].append(job)
-        load[i] += len(job[0].axes)
+        load[i] += _axes(job)
     return [s for s in shares if s]
 
 
@@ -647,8 +679,8 @@ def run_plots(
         The fault plan's windows (start s, end s or None: to the end, kind), shaded on every
         plot over time.
 
-    The figures are saved at the end, shared out among two processes where the machine has
-    two CPUs (:func:`rendering`).
+    The figures are drawn and saved at the end, shared out among two processes where the
+    machine has two CPUs (:func:`rendering`, :func:`draw_later`).
 
     Returns
     -------
@@ -684,7 +716,9 @@ def run_plots(
         if levels:
             runs = [(f"{lab}: measured", _BUS, "-", t, tr.q_meas)]
             runs += [(f"{o}: measured", _OFFLINE, "--", ot.t, ot.q_meas) for o, ot in beside]
-            step_response_plot(
+            draw_later(
+                len(levels),
+                step_response_plot,
                 *target("step_response", "Step response against the specification's targets"),
                 names,
                 levels,
@@ -701,11 +735,25 @@ def run_plots(
     ]
     series += [(f"{o}: measured", dashed, ot.t, ot.q_meas) for o, ot in beside]
     w = fault_windows
-    _per_joint(*target("angles", "Joint angles over time"), names, "rad", series, windows=w)
+    draw_later(
+        len(names),
+        _per_joint,
+        *target("angles", "Joint angles over time"),
+        names,
+        "rad",
+        series,
+        windows=w,
+    )
     series = [("true", thick, t, tr.qd_true), (f"{lab}: Kalman estimate", thin, t, tr.v_kf)]
     series += [(f"{o}: true", dashed, ot.t, ot.qd_true) for o, ot in beside]
-    _per_joint(
-        *target("velocities", "Joint velocities over time"), names, "rad/s", series, windows=w
+    draw_later(
+        len(names),
+        _per_joint,
+        *target("velocities", "Joint velocities over time"),
+        names,
+        "rad/s",
+        series,
+        windows=w,
     )
     series = [
         (f"{lab}: commanded", thin, t, tr.tau_cmd),
@@ -714,18 +762,30 @@ def run_plots(
     if _finite(run.tau_true):
         series.insert(0, ("applied (true)", thick, t, run.tau_true))
     series += [(f"{o}: commanded", dashed, ot.t, ot.tau_cmd) for o, ot in beside]
-    _per_joint(*target("torques", "Joint torques over time"), drives, "N·m", series, windows=w)
+    draw_later(
+        len(drives),
+        _per_joint,
+        *target("torques", "Joint torques over time"),
+        drives,
+        "N·m",
+        series,
+        windows=w,
+    )
     if _finite(tr.current) and plant.servo:
         cur = np.full((len(t), len(drives)), np.nan)
         cur[:, plant.servo] = tr.current[:, : len(plant.servo)]
-        _per_joint(
+        draw_later(
+            len(drives),
+            _per_joint,
             *target("currents", "Motor currents over time (true)"),
             drives,
             "A",
             [("motor current", thin, t, cur)],
             windows=w,
         )
-    velocity_estimate_plot(
+    draw_later(
+        2 * len(names),
+        velocity_estimate_plot,
         *target("velocity_estimate", "Velocity estimates against the true velocity"),
         names,
         t,
@@ -736,7 +796,9 @@ def run_plots(
         windows=w,
     )
     timing = dict(run.timing) or {"compute_us": np.asarray(tr.compute_s) * 1e6}
-    timing_plot(
+    draw_later(
+        8,
+        timing_plot,
         *target("timing", "Per-cycle timing (histograms and time series)"),
         timing,
         run.baseline_us,
@@ -745,7 +807,9 @@ def run_plots(
         windows=w,
     )
     if _finite(run.bus_load_pct):
-        bus_load_plot(
+        draw_later(
+            1,
+            bus_load_plot,
             *target("bus_load", "Modelled bus load per SYNC cycle"),
             np.asarray(run.bus_load_pct, dtype=float),
             variant.control.period_s,
@@ -756,7 +820,9 @@ def run_plots(
     good = np.all(np.isfinite(q_draw), axis=1)
     if mech.n > 1 and good.sum() >= 2:  # a bare shaft has nothing to show
         tip_ref = law.tip_pose if law is not None else None
-        mechanism_plot(
+        draw_later(
+            1,
+            mechanism_plot,
             *target("mechanism", "The mechanism at a few instants, and the tool tip's path"),
             mech,
             t[good],

@@ -304,3 +304,60 @@ def test_figures_a_failing_child_was_to_save_are_saved_by_the_parent(
     assert set(saved_by.values()) == {parent}
     with pytest.raises(ChildProcessError):
         os.waitpid(-1, os.WNOHANG)  # no child left to reap
+
+
+def _drawn(path: Path, k: int, marks: Path, fail_in_child_of: int | None) -> None:
+    """A plot function for :func:`hil.results.plots.draw_later`: ``k + 1`` axes, its drawing
+    process marked (``marks/<name>.<pid>``); a child of ``fail_in_child_of`` fails (ENOSPC)."""
+    import os
+
+    from matplotlib.figure import Figure
+
+    import hil.results.plots as plots
+
+    (marks / f"{path.name}.{os.getpid()}").touch()
+    if fail_in_child_of is not None and os.getpid() != fail_in_child_of:
+        raise OSError(28, "No space left on device")
+    fig = Figure(figsize=(2, 2))
+    for i in range(k + 1):
+        fig.add_subplot(k + 1, 1, i + 1).plot([0, 1], [0, k])
+    plots._save(fig, path, f"figure {k}")
+
+
+@pytest.mark.parametrize("child_fails", [False, True])
+def test_drawings_are_shared_out_and_a_failing_childs_are_drawn_by_the_parent(
+    tmp_path: Path, child_fails: bool
+) -> None:
+    """:func:`hil.results.plots.draw_later` inside :func:`rendering` with two processes: the
+    drawing itself (not only the saving) is shared out, the heaviest first: a forked child
+    draws its share; when it fails, the parent draws that share again, so every plot is there;
+    no child is left to reap."""
+    import os
+
+    import hil.results.plots as plots
+
+    parent = os.getpid()
+    marks, out = tmp_path / "marks", tmp_path / "plots"
+    marks.mkdir()
+    out.mkdir()
+    with plots.rendering(workers=2):
+        for k in range(4):
+            plots.draw_later(
+                k + 1, _drawn, out / f"f{k}.png", k, marks, parent if child_fails else None
+            )
+        assert not list(marks.iterdir())  # nothing drawn yet
+    assert sorted(p.name for p in out.iterdir()) == [f"f{k}.png" for k in range(4)]
+    by = {}
+    for m in marks.iterdir():
+        name, pid = m.name.rsplit(".", 1)
+        by.setdefault(name, set()).add(int(pid))
+    child = {pid for pids in by.values() for pid in pids} - {parent}
+    assert len(child) == 1  # one child drew (or tried) its share
+    # the heaviest (4 axes) to one process, the next (3) to the other: f3 and f2 apart
+    assert by["f3.png"] != by["f2.png"]
+    if child_fails:  # what the child tried was drawn again here
+        assert all(parent in pids for pids in by.values())
+    else:
+        assert all(len(pids) == 1 for pids in by.values())
+    with pytest.raises(ChildProcessError):
+        os.waitpid(-1, os.WNOHANG)
