@@ -347,7 +347,7 @@ def test_drawings_are_shared_out_and_a_failing_childs_are_drawn_by_the_parent(
             )
         assert not list(marks.iterdir())  # nothing drawn yet
     assert sorted(p.name for p in out.iterdir()) == [f"f{k}.png" for k in range(4)]
-    by = {}
+    by: dict[str, set[int]] = {}
     for m in marks.iterdir():
         name, pid = m.name.rsplit(".", 1)
         by.setdefault(name, set()).add(int(pid))
