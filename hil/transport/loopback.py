@@ -34,8 +34,9 @@ flags: bit 0 29-bit identifier, 1 remote frame, 2 error frame, 3 CAN FD, 4 bit-r
 python-can's ``pack_message`` / ``unpack_message`` (msgpack of the Message's fields) cost 1.3 µs and
 2.6 µs per frame against 0.3 µs and 1.3 µs for this layout (timeit, python-can 4.6); a lockstep
 cycle of the gymnast moves 8 frames through three processes, and unpacking was the largest item
-(28 %) of the recorder's time (py-spy). The Message is still python-can's, built with
-``check=True``.
+(28 %) of the recorder's time (py-spy). The Message is still python-can's, validated as
+``check=True`` does: a classical 11-bit data frame by the same checks inline (0.9 µs a frame
+less, sent and received), any other frame by ``Message._check`` itself.
 
 A burst (:meth:`LoopbackBus.send_many`: the frames a sender has ready at once, such as a lockstep
 emulator's answers to a SYNC) goes as one datagram of up to ``MAX_BURST`` frames::
@@ -43,15 +44,15 @@ emulator's answers to a SYNC) goes as one datagram of up to ``MAX_BURST`` frames
     magic "HIL\\x03" (4) | channel tag (4) | sender id (8) | sequence number of its first frame (4)
     then per frame: CAN-ID (4) | flags (1) | DLC (1) | data length (1) | data
 
-Every frame of it has its own sequence number (the first's, plus its place), and the receivers
-see single frames, in order, each with the datagram's receive timestamp (the frames were handed
-to the kernel at once). A datagram costs a send and a wake-up of every receiver, whatever it
-carries: a 10 s lockstep gymnast run moves 3 datagrams a cycle instead of 9, and its processes'
-system time fell from 3.5-4.0 s to 2.9-3.2 s (three runs each, side by side, this 2-core VM; the
-loop's wall time moved less than the machine's noise). What a receiver
-has read of a burst and not yet handed out is queued in the bus object, so the socket's
-``fileno()`` is not readable for it: read with ``recv`` (python-can's threaded ``Notifier`` does),
-not by waiting for the file descriptor alone.
+Every frame of it has its own sequence number (the first's, plus its place), and the receivers see
+single frames, in order, each with the datagram's receive timestamp (the frames were handed to the
+kernel at once). A datagram costs a send and a wake-up of every receiver, whatever it carries: a 10
+s lockstep gymnast run moves 3 datagrams a cycle instead of 9, and its processes' system time fell
+from 3.5-4.0 s to 2.9-3.2 s (three runs each, side by side, this 2-core VM; the loop's wall time
+moved less than the machine's noise); it now moves 2 (the master's RPDOs and the next SYNC go
+together: ``ControllerProcess._write``). What a receiver has read of a burst and not yet handed out
+is queued in the bus object, so the socket's ``fileno()`` is not readable for it: read with
+``recv`` (python-can's threaded ``Notifier`` does), not by waiting for the file descriptor alone.
 
 SocketCAN semantics kept: a bus object does not receive its own frames unless
 ``receive_own_messages=True`` (then with ``is_rx=False``); other bus objects, in this process or
