@@ -524,7 +524,7 @@ class ControllerProcess:
         self.loop_started_at = time.time()
         next_progress = t_loop0
         for k in range(self.cycles):
-            if stop.is_set() and s.synced is None:  # a cycle whose SYNC is out is finished
+            if stop.is_set():  # a SYNC already out (lockstep) is left as a stop in its read does
                 break
             self._read(s, k, stop)
             if stop.is_set():
