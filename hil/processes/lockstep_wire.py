@@ -167,6 +167,8 @@ class LockstepWire:
         #: frames that never won the wire in their cycle (a babbling node)
         self.starved = 0
         self._starved_tpdo = False
+        #: take :meth:`_plain_burst` where it applies (False: the general path always; tests)
+        self.plain = True
 
     def _wire_s(self, msg: can.Message) -> float:
         return wire_bits(msg.arbitration_id, bytes(msg.data), msg.is_extended_id) / self.bitrate
@@ -193,6 +195,10 @@ class LockstepWire:
         self._t = t
         deadline = t + LOCKSTEP_TPDO_DEADLINE * self.period
         next_sync = t + self.period
+        if self.plain and not (self.babble or self._pending) and self.delay_of is None:
+            quick = self._plain_burst(t, frames, missing, extra_compute_s, deadline, next_sync)
+            if quick is not None:
+                return quick
         babble = self._babble_frames(t, next_sync)
         flooding = bool(babble)
         start = max(t, self._busy)
@@ -258,6 +264,62 @@ class LockstepWire:
             else:
                 self._pending.append((arrival, seq, msg))
                 missing |= _is_tpdo(msg)
+        self.late += len(late)
+        self._rpdo_at = (deadline if missing else read_end) + self.compute_s + extra_compute_s
+        return in_cycle, late
+
+    def _plain_burst(
+        self,
+        t: float,
+        frames: list[can.Message],
+        missing: bool,
+        extra_compute_s: float,
+        deadline: float,
+        next_sync: float,
+    ) -> tuple[list[can.Message], list[can.Message]] | None:
+        """:meth:`burst` where no fault acts on the wire (no delay, no retry, no babble, nothing
+        pending from an earlier cycle) and every frame is a standard one, ready at the SYNC's
+        arrival: what the general path gives, computed without its queues (it was 45 us of
+        the emulator's 245 us a cycle on the critical path). None, and nothing changed, where
+        that does not hold: the general path then runs."""
+        start = max(t, self._busy) + self._sync_s
+        if start >= next_sync or self.retries_of is not None:
+            return None
+        ready_of = self._ready_of
+        keyed = []
+        for i, msg in enumerate(frames):
+            if msg.is_extended_id or ready_of.get(msg.arbitration_id & 0x7F, start) > start:
+                return None
+            keyed.append((msg.arbitration_id, msg.is_remote_frame, i, msg))
+        # all ready at once on a free wire: by priority (_priority: the identifier, a data
+        # frame before a remote one), ties in the order sent; each arrives at the end of its
+        # wire time, so in that order
+        keyed.sort()
+        seq0 = self._seq
+        busy = read_end = start
+        in_cycle: list[can.Message] = []
+        late: list[can.Message] = []
+        pending: list[tuple[float, int, can.Message]] = []
+        for _, _, i, msg in keyed:
+            busy += self._wire_s(msg)
+            if busy <= deadline:
+                in_cycle.append(msg)
+                if _is_tpdo(msg):
+                    read_end = busy
+            elif busy <= next_sync:
+                late.append(msg)
+                missing |= _is_tpdo(msg)
+            else:
+                pending.append((busy, seq0 + i, msg))
+                missing |= _is_tpdo(msg)
+        for msg in frames:
+            ready_of[msg.arbitration_id & 0x7F] = start
+        self._seq = seq0 + len(frames)
+        self._pending = pending
+        self._babble_left = []
+        self._busy = busy
+        missing |= self._starved_tpdo
+        self._starved_tpdo = False
         self.late += len(late)
         self._rpdo_at = (deadline if missing else read_end) + self.compute_s + extra_compute_s
         return in_cycle, late

@@ -276,3 +276,72 @@ def test_a_wire_model_fault_is_refused_in_realtime(kind: str) -> None:
         assert lockstep.faults is not None
         with pytest.raises(ConfigError, match=rf"faults\[0\]\.kind: '{kind}' acts on the lockstep"):
             Emulator(dataclasses.replace(variant, faults=faults), bus, "realtime")
+
+
+def _state(w: LockstepWire) -> tuple[object, ...]:
+    """What a wire carries from cycle to cycle (the frames by identity)."""
+    return (
+        w._busy,
+        w._rpdo_at,
+        w._late_busy,
+        w._seq,
+        [(a, s, id(m)) for a, s, m in w._pending],
+        [(a, s, id(m)) for a, s, m in w._held],
+        dict(w._ready_of),
+        w.late,
+        w.deferred,
+        w._starved_tpdo,
+    )
+
+
+@pytest.mark.parametrize("bitrate", [1e6, 250e3, 125e3])
+def test_the_plain_path_is_the_general_path_where_no_fault_acts(bitrate: float) -> None:
+    """Without a fault plan the wire takes a short path (no queues): over random cycles (TPDOs,
+    heartbeats and remote frames of random lengths, in random order; a compute that may end after
+    the next SYNC; slow bitrates where frames come late or in a later cycle) it returns the same
+    frames in the same order and carries the same state as the general path, to the bit."""
+    import random
+
+    rng = random.Random(17)
+    plain = LockstepWire(period_s=PERIOD, bitrate=bitrate, compute_s=300e-6)
+    general = LockstepWire(period_s=PERIOD, bitrate=bitrate, compute_s=300e-6)
+    general.plain = False
+    took_plain = plain_late = 0
+    short = plain._plain_burst
+
+    def counted(*args: Any) -> Any:
+        nonlocal took_plain, plain_late
+        out = short(*args)
+        took_plain += out is not None
+        plain_late += out is not None and bool(out[1] or plain._pending)
+        return out
+
+    plain._plain_burst = counted  # type: ignore[assignment]
+    most = {1e6: 6, 250e3: 3, 125e3: 2}[bitrate]  # frames a cycle: the slow wires often fit
+    for k in range(400):
+        frames = []
+        for node in rng.sample(range(1, 9), rng.randint(0, most)):
+            cob = rng.choice((0x180, 0x280, 0x700)) + node
+            remote = cob >= 0x700 and rng.random() < 0.2
+            data = b"" if remote else bytes(rng.randrange(256) for _ in range(rng.randint(0, 8)))
+            frames.append(
+                can.Message(
+                    arbitration_id=cob, data=data, is_extended_id=False, is_remote_frame=remote
+                )
+            )
+        t = k * PERIOD
+        missing = rng.random() < 0.05
+        extra = rng.choice((0.0, 0.0, 0.0, 0.8e-3))
+        got = plain.burst(t, frames, missing=missing, extra_compute_s=extra)
+        want = general.burst(t, frames, missing=missing, extra_compute_s=extra)
+        assert [list(map(id, g)) for g in got] == [list(map(id, w)) for w in want], k
+        assert _state(plain) == _state(general), k
+        for node in range(1, 4 if bitrate == 1e6 else 2):  # the master's RPDOs of the cycle
+            rpdo = _rpdo(node)
+            assert plain.to_node(rpdo, node) == general.to_node(rpdo, node), k
+        assert list(map(id, plain.due())) == list(map(id, general.due())), k
+        assert _state(plain) == _state(general), k
+    assert took_plain > (300 if bitrate == 1e6 else 25)  # the short path was taken
+    if bitrate < 1e6:  # and on the slow wires it had frames late or for a later cycle
+        assert plain_late > 0
+        assert plain.deferred > 0
