@@ -524,8 +524,8 @@ class ControllerProcess:
         self.loop_started_at = time.time()
         next_progress = t_loop0
         for k in range(self.cycles):
-            if stop.is_set():  # a SYNC already out (lockstep) is left as a stop in its read does
-                break
+            if stop.is_set():  # a SYNC sent with the RPDOs (lockstep) is left unread, as a
+                break  # stop during a read leaves its cycle
             self._read(s, k, stop)
             if stop.is_set():
                 break
@@ -825,7 +825,7 @@ class ControllerProcess:
             permille[i] = max(-limits[i], min(limits[i], pm))
         then: list[can.Message] = []
         if then_sync:
-            then = [SYNC, self._heartbeat] if (k + 1) % s.hb_every == s.hb_phase else [SYNC]
+            then = self._sync_frames((k + 1) % s.hb_every == s.hb_phase)
             s.synced = (time.time(), time.monotonic())
         if s.controlwords is None:
             self._send_rpdos(s.controlword, permille, then)
@@ -1001,10 +1001,14 @@ class ControllerProcess:
             self._flush_records()
 
     # -- the pieces the loop and the safe stop share ------------------------------------------
+    def _sync_frames(self, heartbeat: bool) -> list[can.Message]:
+        """SYNC, then the master's heartbeat where ``heartbeat``."""
+        return [SYNC, self._heartbeat] if heartbeat else [SYNC]
+
     def _send_sync(self, heartbeat: bool) -> None:
         """SYNC, then the master's heartbeat where ``heartbeat``."""
         if heartbeat:
-            self._send_frames([SYNC, self._heartbeat])
+            self._send_frames(self._sync_frames(True))
         else:
             self.bus.send(SYNC)
 

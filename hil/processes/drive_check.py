@@ -165,8 +165,8 @@ def scan(
     :data:`BOOT_WAIT_S`), then for the answers to the 127 requests until every expected node has
     answered and :data:`SCAN_ANSWER_S` has passed since the last request was on the wire (its
     wire time at ``bitrate``, bit/s, or its hand-over to the bus, the later), so that a node the
-    scenario does not have answers in that time too; at most
-    :data:`SCAN_WAIT_S` (all of it where an expected node does not answer).
+    scenario does not have answers in that time too; at most :data:`SCAN_WAIT_S` (all of it
+    where an expected node does not answer).
     """
     assert network.bus is not None  # connected
     want = {n for n in expected if n != master}
@@ -188,7 +188,8 @@ def scan(
     network.scanner.reset()
     t1 = time.monotonic()
     network.scanner.search()
-    # the requests are on the wire by the later of their wire time and their hand-over
+    # the requests are on the wire by the later of their wire time (as 8 zero bytes each: the
+    # most stuff bits, so never less than theirs) and their hand-over to the bus
     sent = max(t1 + 127 * wire_bits(0x67F, bytes(8), False) / bitrate, time.monotonic())
     _wait(lambda: want <= set(network.scanner.nodes), sent + SCAN_ANSWER_S, t1 + SCAN_WAIT_S)
     return sorted(n for n in network.scanner.nodes if n != master)

@@ -31,20 +31,22 @@ class CycleLoad:
     fits: bool
 
 
+def _crc15_bits(v: int, k: int) -> int:
+    """The CRC-15 register after the ``k`` input bits of ``v`` (most significant first) from 0."""
+    crc = 0
+    for i in range(k - 1, -1, -1):
+        feedback = ((v >> i) & 1) ^ ((crc >> 14) & 1)
+        crc = (crc << 1) & 0x7FFF
+        if feedback:
+            crc ^= CRC15_POLYNOMIAL
+    return crc
+
+
 def _crc15_table() -> tuple[int, ...]:
-    """The CRC-15 register after the 8 input bits of ``x`` (most significant first) from 0, for
-    every byte ``x``: the register after a byte ``b`` from ``c`` is then
-    ``(c << 8) & 0x7FFF ^ table[(c >> 7) & 0xFF ^ b]`` (the CRC is linear)."""
-    out = []
-    for x in range(256):
-        crc = 0
-        for i in range(7, -1, -1):
-            feedback = ((x >> i) & 1) ^ ((crc >> 14) & 1)
-            crc = (crc << 1) & 0x7FFF
-            if feedback:
-                crc ^= CRC15_POLYNOMIAL
-        out.append(crc)
-    return tuple(out)
+    """The CRC-15 register after the 8 input bits of ``x`` from 0, for every byte ``x``: the
+    register after a byte ``b`` from ``c`` is then ``(c << 8) & 0x7FFF ^ table[(c >> 7) & 0xFF ^
+    b]`` (the CRC is linear)."""
+    return tuple(_crc15_bits(x, 8) for x in range(256))
 
 
 #: bit stuffing as a state machine: the state is the last bit sent and how many equal bits end
@@ -62,58 +64,32 @@ def _stuff_bit(state: int, bit: int) -> tuple[int, int]:
     return 4 * bit + run - 1, 0
 
 
+def _stuff_bits(state: int, v: int, k: int) -> tuple[int, int]:
+    """(state, stuff bits sent) after the ``k`` bits of ``v`` (most significant first)."""
+    count = 0
+    for i in range(k - 1, -1, -1):
+        state, c = _stuff_bit(state, (v >> i) & 1)
+        count += c
+    return state, count
+
+
 def _stuff_table() -> tuple[int, ...]:
     """Per state and byte: the state after the byte's 8 bits | the stuff bits they cost << 4."""
     out = []
     for state in range(_STUFF_START + 1):
         for x in range(256):
-            st, count = state, 0
-            for i in range(7, -1, -1):
-                st, c = _stuff_bit(st, (x >> i) & 1)
-                count += c
+            st, count = _stuff_bits(state, x, 8)
             out.append(st | count << 4)
     return tuple(out)
 
 
-def _crc15_lead_table() -> tuple[tuple[int, ...], ...]:
-    """The CRC-15 register after the first ``k`` bits (``k`` < 8) from 0, for every value ``v``
-    of them: ``table[k][v]`` (what the byte-wise update cannot take: the bits before the last
-    whole bytes)."""
-    out = []
-    for k in range(8):
-        row = []
-        for v in range(1 << k):
-            crc = 0
-            for i in range(k - 1, -1, -1):
-                feedback = ((v >> i) & 1) ^ ((crc >> 14) & 1)
-                crc = (crc << 1) & 0x7FFF
-                if feedback:
-                    crc ^= CRC15_POLYNOMIAL
-            row.append(crc)
-        out.append(tuple(row))
-    return tuple(out)
-
-
-def _stuff_lead_table() -> tuple[tuple[tuple[int, int], ...], ...]:
-    """The stuffing state and the stuff bits after the first ``k`` bits (``k`` < 8) from the
-    start, for every value ``v`` of them: ``table[k][v]``."""
-    out = []
-    for k in range(8):
-        row = []
-        for v in range(1 << k):
-            state, stuffed = _STUFF_START, 0
-            for i in range(k - 1, -1, -1):
-                state, c = _stuff_bit(state, (v >> i) & 1)
-                stuffed += c
-            row.append((state, stuffed))
-        out.append(tuple(row))
-    return tuple(out)
-
-
+#: the bits before the last whole bytes (``k`` < 8 of them, value ``v``), which the byte-wise
+#: update cannot take: ``_CRC15_LEAD[k][v]``, the register after them from 0, and
+#: ``_STUFF_LEAD[k][v]``, (state, stuff bits) after them from the start
+_CRC15_LEAD = tuple(tuple(_crc15_bits(v, k) for v in range(1 << k)) for k in range(8))
+_STUFF_LEAD = tuple(tuple(_stuff_bits(_STUFF_START, v, k) for v in range(1 << k)) for k in range(8))
 _CRC15_TABLE = _crc15_table()
 _STUFF_TABLE = _stuff_table()
-_CRC15_LEAD = _crc15_lead_table()
-_STUFF_LEAD = _stuff_lead_table()
 #: CRC delimiter, ACK slot and delimiter, EOF, and the interframe space: never stuffed
 _CLASSIC_TAIL_BITS = 1 + 1 + 1 + 7 + INTERFRAME_SPACE_BITS
 
