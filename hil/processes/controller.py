@@ -1007,10 +1007,7 @@ class ControllerProcess:
 
     def _send_sync(self, heartbeat: bool) -> None:
         """SYNC, then the master's heartbeat where ``heartbeat``."""
-        if heartbeat:
-            self._send_frames(self._sync_frames(True))
-        else:
-            self.bus.send(SYNC)
+        self._send_frames(self._sync_frames(heartbeat))
 
     def _send_rpdos(
         self, controlword: int, permille: list[int], then: Sequence[can.Message] = ()

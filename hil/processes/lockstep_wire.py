@@ -167,8 +167,6 @@ class LockstepWire:
         #: frames that never won the wire in their cycle (a babbling node)
         self.starved = 0
         self._starved_tpdo = False
-        #: take :meth:`_plain_burst` where it applies (False: the general path always; tests)
-        self.plain = True
 
     def _wire_s(self, msg: can.Message) -> float:
         return wire_bits(msg.arbitration_id, bytes(msg.data), msg.is_extended_id) / self.bitrate
@@ -195,7 +193,7 @@ class LockstepWire:
         self._t = t
         deadline = t + LOCKSTEP_TPDO_DEADLINE * self.period
         next_sync = t + self.period
-        if self.plain and not (self.babble or self._pending) and self.delay_of is None:
+        if self.delay_of is None and self.retries_of is None and not (self.babble or self._pending):
             quick = self._plain_burst(t, frames, missing, extra_compute_s, deadline, next_sync)
             if quick is not None:
                 return quick
@@ -283,7 +281,7 @@ class LockstepWire:
         the emulator's 245 us a cycle on the critical path). None, and nothing changed, where
         that does not hold: the general path then runs."""
         start = max(t, self._busy) + self._sync_s
-        if start >= next_sync or self.retries_of is not None:
+        if start >= next_sync:
             return None
         ready_of = self._ready_of
         keyed = []

@@ -159,9 +159,9 @@ def _thin(t: Any, y: Any) -> tuple[Any, Any]:
     return t[idx], y[idx]
 
 
-#: a figure drawn and not saved yet, with its path and dpi; or a figure still to draw and save
-#: (:func:`draw_later`: the drawing function with its arguments, and the figure's axes)
-_Job = tuple[Figure, Path, int] | tuple[Callable[[], object], int]
+#: what is left to do of a figure, and its axes (what its drawing costs, :func:`_shares`): the
+#: saving of one drawn (:func:`save_figure`), or the drawing and saving (:func:`draw_later`)
+_Job = tuple[Callable[[], object], int]
 #: what :func:`rendering` saves (and draws) at its end, together, in parallel
 _PENDING: list[list[_Job]] = []
 
@@ -177,8 +177,12 @@ def save_figure(fig: Figure, path: Path, dpi: int = DPI) -> None:
     """``fig.savefig(path, dpi=dpi)``, now or, inside :func:`rendering`, when that ends (with
     the other figures drawn inside it, in parallel)."""
     if _PENDING:
-        _PENDING[-1].append((fig, path, dpi))
+        _PENDING[-1].append((functools.partial(_savefig, fig, path, dpi), len(fig.axes)))
         return
+    fig.savefig(path, dpi=dpi)
+
+
+def _savefig(fig: Figure, path: Path, dpi: int) -> None:
     fig.savefig(path, dpi=dpi)
 
 
@@ -194,16 +198,12 @@ def draw_later(axes: int, draw: Callable[..., object], *args: Any, **kwargs: Any
 
 
 def _do(jobs: list[_Job]) -> None:
-    """Save each figure, draw (and save) each drawing, here and now."""
+    """Each job, here and now."""
     held = _PENDING[:]  # a drawing's save_figure saves at once, not into an outer rendering
     _PENDING.clear()
     try:
-        for job in jobs:
-            if len(job) == 3:
-                fig, path, dpi = job
-                fig.savefig(path, dpi=dpi)
-            else:
-                job[0]()
+        for do, _ in jobs:
+            do()
     finally:
         _PENDING[:] = held
 
@@ -278,21 +278,16 @@ def _rendered(func: Callable[_P, _T]) -> Callable[_P, _T]:
     return rendered
 
 
-def _axes(job: _Job) -> int:
-    """A job's axes: its figure's, or those its drawing will have."""
-    return len(job[0].axes) if len(job) == 3 else job[1]
-
-
 def _shares(jobs: list[_Job], n: int) -> list[list[_Job]]:
     """``jobs`` in ``n`` shares of about equal drawing time (its axes: ticks and their labels
     are most of it), the largest first, each to the share with the least so far."""
     n = max(1, min(n, len(jobs)))
     shares: list[list[_Job]] = [[] for _ in range(n)]
     load = [0] * n
-    for job in sorted(jobs, key=lambda j: -_axes(j)):
+    for job in sorted(jobs, key=lambda j: -j[1]):
         i = load.index(min(load))
         shares[i].append(job)
-        load[i] += _axes(job)
+        load[i] += job[1]
     return [s for s in shares if s]
 
 

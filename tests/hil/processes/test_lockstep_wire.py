@@ -304,8 +304,9 @@ def test_the_plain_path_is_the_general_path_where_no_fault_acts(bitrate: float) 
 
     rng = random.Random(17)
     plain = LockstepWire(period_s=PERIOD, bitrate=bitrate, compute_s=300e-6)
-    general = LockstepWire(period_s=PERIOD, bitrate=bitrate, compute_s=300e-6)
-    general.plain = False
+    general = LockstepWire(  # a delay of none: the general path, always
+        period_s=PERIOD, bitrate=bitrate, compute_s=300e-6, delay_of=lambda *_: 0.0
+    )
     took_plain = plain_late = 0
     short = plain._plain_burst
 
