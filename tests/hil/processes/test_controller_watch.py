@@ -2,10 +2,12 @@
 processes on a loopback bus) with a third bus object that sends what a misbehaving bus would.
 
 In lockstep the third object counts SYNCs and acts after a given one, so the incident's cycle is
-known. Each test asserts the master's reaction (the cycle of detection, the safe stop in the
-frames log: quick stop, then no non-zero torque, the drive in SWITCH ON DISABLED), the run's
-outcome and exit status, the report's ``incidents``/``emcy``/``node_states``/``malformed_frames``
-and the ``drives_operational`` verdict, and that no process of the run is left.
+known (the duplicate-id test runs in realtime at 50 Hz instead: its answers must fall in the
+cycles they answer whatever the host's load, and 0.5 ms lockstep cycles leave it no slack).
+Each test asserts the master's reaction (the cycle of detection, the safe stop in the frames log:
+quick stop, then no non-zero torque, the drive in SWITCH ON DISABLED), the run's outcome and exit
+status, the report's ``incidents``/``emcy``/``node_states``/``malformed_frames`` and the
+``drives_operational`` verdict, and that no process of the run is left.
 """
 
 from __future__ import annotations
@@ -30,7 +32,6 @@ from drives import cob_ids
 from drives.cia402 import Cia402State, state_from_statusword
 from hil.results.rundir import INCIDENTS, PROGRESS, ready_file
 from hil.transport.bus import BusSpec, open_bus
-from hil.transport.end_of_cycle import is_end_of_cycle
 
 from .conftest import MOTOR_STEP
 
@@ -39,6 +40,8 @@ AT_SYNC = 40
 #: drive node 1 of the motor step: its TPDO1 (statusword, position, torque) and RPDO1
 TPDO1, RPDO1 = cob_ids.tpdo(1), cob_ids.rpdo(1)
 QUICK_STOP_CW = 0x0002
+#: how long after a SYNC the second node 1 of the duplicate-id test answers (realtime, 50 Hz)
+ANSWER_S = 0.003
 
 Injector = Callable[[can.BusABC, int], None]
 
@@ -60,11 +63,8 @@ def _inject(
     act: Injector,
     stop: threading.Event,
     errors: list[BaseException],
-    after_burst: bool = False,
 ) -> None:
-    """Join the run's bus once the emulator is on it; call ``act(bus, k)`` after each SYNC k
-    (``after_burst``: after the emulator's burst for it, its end-of-cycle frame, so that what
-    ``act`` sends is read in the master's next cycle, whatever the wall clock's timing)."""
+    """Join the run's bus once the emulator is on it; call ``act(bus, k)`` after each SYNC k."""
     try:
         ready = out / ready_file("emulator")
         while not ready.exists():
@@ -78,7 +78,7 @@ def _inject(
                 msg = bus.recv(0.05)
                 if msg is None:
                     continue
-                if is_end_of_cycle(msg) if after_burst else msg.arbitration_id == cob_ids.SYNC:
+                if msg.arbitration_id == cob_ids.SYNC:
                     act(bus, k)
                     k += 1
     except BaseException as err:  # reported by the test
@@ -104,14 +104,11 @@ def _hil_run(
     act: Injector | None,
     *args: str,
     during: Callable[[Path], None] | None = None,
-    after_burst: bool = False,
 ) -> tuple[int, dict[str, Any], Path]:
     out = tmp_path / "run"
     stop, errors = threading.Event(), list[BaseException]()
     injector = (
-        threading.Thread(target=_inject, args=(out, act, stop, errors, after_burst))
-        if act is not None
-        else None
+        threading.Thread(target=_inject, args=(out, act, stop, errors)) if act is not None else None
     )
     if injector is not None:
         injector.start()
@@ -247,19 +244,29 @@ def test_boot_up_of_a_node_stops_the_run(tmp_path: Path) -> None:
 
 
 def test_duplicate_node_id_stops_the_run(tmp_path: Path) -> None:
-    """A second node 1 answers every SYNC from AT_SYNC on with its own TPDO1, after the
-    emulator's burst: the master reads it in its next cycle, beside the real node's (when a third
-    bus object's frame comes relative to the burst is the wall clock's; a frame that came before
-    the burst in one cycle and after it in the next would leave a cycle with one TPDO1)."""
+    """A second node 1 answers every SYNC from AT_SYNC on with its own TPDO1, ``ANSWER_S`` after
+    it: after the real node's, which ended the master's wait for the cycle, and well before the
+    next SYNC (20 ms at 50 Hz, realtime). Its receive stamp says it was sent in the cycle whose
+    TPDO1 the master has: a second TPDO1 of that cycle, found as the master reads on, in the
+    next one. In lockstep the cycles follow each other as fast as the processes go (0.5 ms): a
+    third bus object's frame then falls in one cycle or the next by how soon this thread runs on
+    a loaded host, and the run of duplicate cycles breaks (CI: detected at cycle 50, not by 45)."""
     fake = _msg(TPDO1, struct.pack("<HiH", 0x0627, 12345, 0))
 
     def act(bus: can.BusABC, k: int) -> None:
         if k >= AT_SYNC:
+            time.sleep(ANSWER_S)
             bus.send(fake)
 
-    code, report, out = _hil_run(tmp_path, MOTOR_STEP, act, "--duration", "2", after_burst=True)
+    code, report, out = _hil_run(
+        tmp_path,
+        MOTOR_STEP,
+        act,
+        *("--mode", "realtime", "--rate", "50", "--duration", "1"),
+    )
     inc = _assert_failed(code, report, "duplicate_id")
     assert inc["node"] == 1
+    assert "(4 cycles in a row)" in inc["text"]
     # two TPDOs of node 1 in max_missing_cycles + 1 = 4 cycles in a row (a late TPDO of a
     # node catching up makes two in one cycle, never in four), from AT_SYNC + 1
     assert AT_SYNC + 4 <= inc["cycle"] <= AT_SYNC + 4 + 1
