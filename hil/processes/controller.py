@@ -67,6 +67,7 @@ import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
+from functools import partial
 from pathlib import Path
 from typing import Any, Literal
 
@@ -107,14 +108,9 @@ from hil.processes.clock import (
     restore_settings,
 )
 from hil.processes.drive_check import Row, compare, expected_nodes, mismatches, refusal
+from hil.results.background_writes import BackgroundWriter, replace_text, write_bytes_atomic
 from hil.results.references import LawReference
-from hil.results.rundir import (
-    CompactedRows,
-    RowsWriter,
-    reference_path,
-    rows_path,
-    write_json_atomic,
-)
+from hil.results.rundir import CompactedRows, RowsWriter, json_bytes, reference_path, rows_path
 from hil.transport.bus import LOCKSTEP_POLL_US, recv_polling, send_burst
 from hil.transport.end_of_cycle import is_end_of_cycle, late_count
 from plant_emulator.build import build_plant
@@ -122,6 +118,7 @@ from plant_emulator.mechanisms.base import FloatArray
 from plant_emulator.plant import CoupledPlant
 
 __all__ = ["ControllerProcess"]
+
 
 #: python-can buses whose receive timestamps are the host's wall clock (``time.time()``): on them
 #: a frame sent before a SYNC is told by its stamp
@@ -370,6 +367,8 @@ class ControllerProcess:
         self._rows: RowsWriter | None = None
         self._rows_path: Path | None = None
         self._flush_every = _COMPACT_EVERY
+        #: the loop's file writes (progress, events, how it is scheduled), off its thread
+        self._files = BackgroundWriter("controller files")
         #: where to write how the OS schedules the loop (at its first cycle), or None
         self.process_file: Path | None = None
         self._heartbeat = heartbeat_message(nodes.master, NmtState.OPERATIONAL)
@@ -509,9 +508,12 @@ class ControllerProcess:
             try:
                 self._safe_stop()
             finally:
-                self._write_events()
-                if self.settings.gc_disabled:
-                    restore_settings(self.settings)
+                try:  # what the loop handed over, written (a full disk fails the run here)
+                    self._files.close()
+                finally:
+                    self._write_events(now=True)
+                    if self.settings.gc_disabled:
+                        restore_settings(self.settings)
 
     def _loop(self, controller: Controller, stop: threading.Event) -> None:
         """The cyclic loop: :meth:`_read`, :meth:`_update`, :meth:`_write`, :meth:`_record`."""
@@ -997,7 +999,8 @@ class ControllerProcess:
         rec.missing.append(s.expected - s.got)
         if k % self._flush_every == 0:
             if k == 0 and self.process_file is not None:  # scheduled as the loop runs
-                write_json_atomic(self.process_file, process_settings())
+                data = json_bytes(process_settings())
+                self._files.submit(partial(write_bytes_atomic, self.process_file, data))
             self._flush_records()
 
     # -- the pieces the loop and the safe stop share ------------------------------------------
@@ -1025,11 +1028,11 @@ class ControllerProcess:
         )
 
     def _write_progress(self) -> None:
-        """``cycles_done cycles_planned`` into the progress file (for the supervisor's bar)."""
+        """``cycles_done cycles_planned`` into the progress file (for the supervisor's bar), by
+        the files' thread (:mod:`hil.results.background_writes`)."""
         if self.progress is not None:
-            tmp = self.progress.with_suffix(".tmp")
-            tmp.write_text(f"{self.cycles_done} {self.cycles}\n")
-            tmp.replace(self.progress)
+            text = f"{self.cycles_done} {self.cycles}\n"
+            self._files.submit(partial(replace_text, self.progress, text))
 
     def _baseline(self, cycles: int, stop: threading.Event) -> list[float]:
         """The machine's own noise: a bare fixed-rate loop, same settings, as many cycles."""
@@ -1048,11 +1051,16 @@ class ControllerProcess:
         if not msg.is_extended_id and not msg.is_remote_frame:
             self._new += self.watch.frame(msg.arbitration_id, msg.data, self._k, self._t)
 
-    def _write_events(self) -> None:
-        """The watch's events into the events file (atomically: a crash leaves the last)."""
+    def _write_events(self, *, now: bool = False) -> None:
+        """The watch's events into the events file (atomically: a crash leaves the last), by the
+        files' thread unless ``now``."""
         self.watch.changed = False
         if self.events is not None:
-            write_json_atomic(self.events, self.watch.as_dict())
+            data = json_bytes(self.watch.as_dict())
+            if now:
+                write_bytes_atomic(self.events, data)
+            else:
+                self._files.submit(partial(write_bytes_atomic, self.events, data))
 
     # -- shutdown ---------------------------------------------------------------------------
     def _safe_stop(self, timeout_s: float = 2.0) -> None:

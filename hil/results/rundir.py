@@ -30,8 +30,8 @@ report, which says what it lacks).
 from __future__ import annotations
 
 import fnmatch
+import io
 import json
-import os
 import shutil
 import threading
 import time
@@ -44,6 +44,7 @@ from typing import Any
 
 import numpy as np
 
+from hil.results.background_writes import BackgroundWriter, write_bytes_atomic
 from plant_emulator.mechanisms.base import FloatArray
 
 __all__ = [
@@ -66,6 +67,7 @@ __all__ = [
     "RowsWriter",
     "Trace",
     "clear_run_dir",
+    "json_bytes",
     "json_default",
     "load_json",
     "load_npz",
@@ -223,37 +225,56 @@ class RowsWriter:
 
     The file is a sequence of ``.npy`` arrays (:mod:`numpy.lib.format`), one per batch, each a
     structured array with one field per record (its shape per row: ``t`` a scalar, ``position``
-    ``(n,)``); each batch goes to the OS in one :meth:`append` (a few ``write`` calls, no
-    ``fsync``), so that a process killed with SIGKILL loses only the rows not yet appended.
+    ``(n,)``); :meth:`append` builds a batch's bytes in the caller's thread and hands their
+    ``write`` calls (no ``fsync``) to a :class:`~hil.results.background_writes.BackgroundWriter`,
+    so that a cyclic loop never waits on the file system, and a process killed with SIGKILL
+    loses only the rows not yet appended (and those handed over in its last milliseconds).
     :func:`load_rows` reads it back, up to the last complete batch.
 
     Raises
     ------
     OSError
-        The file cannot be created or written (a full disk: ``ENOSPC``).
+        The file cannot be created or written (a full disk: ``ENOSPC``): by the constructor, or
+        by the :meth:`append` or :meth:`close` after the failed write.
     """
 
     def __init__(self, path: Path) -> None:
         self.path = Path(path)
         self._file = self.path.open("wb")
+        self._writes = BackgroundWriter(f"rows {self.path.name}")
 
     def append(self, columns: dict[str, np.ndarray]) -> None:
         """One batch: ``columns`` maps each record's name to its rows (equal lengths)."""
         m = len(next(iter(columns.values()))) if columns else 0
         if m == 0 or self._file.closed:
+            self._writes.check()
             return
         dtype = np.dtype([(k, v.dtype, v.shape[1:]) for k, v in columns.items()])
         block = np.empty(m, dtype)
         for k, v in columns.items():
             block[k] = v
-        np.lib.format.write_array(self._file, block, allow_pickle=False)
-        self._file.flush()
+        buf = io.BytesIO()
+        np.lib.format.write_array(buf, block, allow_pickle=False)
+        data, file = buf.getvalue(), self._file
+
+        def write() -> None:
+            file.write(data)
+            file.flush()
+
+        self._writes.submit(write)
 
     def close(self, *, remove: bool = False) -> None:
-        """Close the file (and remove it: once the complete records are written elsewhere)."""
-        self._file.close()
-        if remove:
-            self.path.unlink(missing_ok=True)
+        """Wait for the batches handed over, close the file (and remove it: once the complete
+        records are written elsewhere, when a failed write does not matter any more)."""
+        try:
+            self._writes.close()
+        except OSError:
+            if not remove:
+                raise
+        finally:
+            self._file.close()
+            if remove:
+                self.path.unlink(missing_ok=True)
 
 
 class CompactedRows:
@@ -409,12 +430,15 @@ def write_json(path: Path, content: Any) -> None:
     path.write_text(json.dumps(content, indent=2, allow_nan=False, default=json_default) + "\n")
 
 
+def json_bytes(content: dict[str, Any]) -> bytes:
+    """``content`` as the atomic JSON files hold it (indented, a newline at the end)."""
+    return (json.dumps(content, indent=2) + "\n").encode()
+
+
 def write_json_atomic(path: Path, content: dict[str, Any]) -> None:
     """Write ``content`` as JSON to ``path`` through a temporary file and a rename: a reader
     polling for the file never sees half of it (the processes' ready files, the sidecars)."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(content, indent=2) + "\n")
-    os.replace(tmp, path)
+    write_bytes_atomic(path, json_bytes(content))
 
 
 def recording_id(scenario: str, variant: str, mode: str, *, when: float | None = None) -> str:
