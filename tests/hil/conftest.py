@@ -1,11 +1,12 @@
-"""Fixtures of the hil tests: one short bus run shared by the tests that read a run directory."""
+"""Fixtures of the hil tests: one short bus run shared by the tests that read a run directory; a
+small real disk that fills up (``small_disk``)."""
 
 from __future__ import annotations
 
 import json
 import subprocess
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -46,3 +47,20 @@ def motor_bus_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, A
         str(REPO / "scenarios" / "motor_step.toml"), "--duration", "0.2", "--out", str(out)
     )
     return report, out
+
+
+@pytest.fixture
+def small_disk(tmp_path: Path) -> Iterator[Path]:
+    """A 96 KiB tmpfs (as root), unmounted after the test."""
+    mnt = tmp_path / "small"
+    mnt.mkdir()
+    r = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=96k", "tmpfs", str(mnt)],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here: {r.stderr.strip() or r.returncode}")
+    yield mnt
+    subprocess.run(["umount", "-l", str(mnt)], check=False)

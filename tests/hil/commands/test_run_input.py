@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 from pathlib import Path
 
 import pytest
@@ -156,23 +155,6 @@ def test_overwrite_refuses_a_folder_that_is_not_a_run(tmp_path: Path) -> None:
     assert "not a run directory (it holds thesis.tex)" in r.stderr
     assert (out / "thesis.tex").read_text() == "mine"
     assert (out / "control.npz").exists()  # nothing removed
-
-
-@pytest.fixture
-def small_disk(tmp_path: Path) -> object:
-    """A 96 KiB tmpfs (as root), unmounted after the test."""
-    mnt = tmp_path / "small"
-    mnt.mkdir()
-    r = subprocess.run(
-        ["mount", "-t", "tmpfs", "-o", "size=96k", "tmpfs", str(mnt)],
-        capture_output=True,
-        text=True,
-        check=False,
-    )
-    if r.returncode != 0:
-        pytest.skip(f"cannot mount a small tmpfs here: {r.stderr.strip() or r.returncode}")
-    yield mnt
-    subprocess.run(["umount", "-l", str(mnt)], check=False)
 
 
 def test_a_full_disk_ends_the_run_with_a_clear_message(small_disk: Path) -> None:

@@ -1,16 +1,14 @@
 """:class:`hil.results.background_writes.BackgroundWriter` and the rows written through it
 (:class:`hil.results.rundir.RowsWriter`): a write that blocks in the kernel (a FIFO nobody reads
 yet) holds up nobody who hands writes over; the writes land in order; a full disk (a real small
-tmpfs) is raised in the handing thread, at the next hand-over or at the close."""
+tmpfs, ``small_disk``) is raised in the handing thread, at the next hand-over or at the close."""
 
 from __future__ import annotations
 
 import errno
 import os
-import subprocess
 import threading
 import time
-from collections.abc import Iterator
 from functools import partial
 from pathlib import Path
 
@@ -54,26 +52,9 @@ def test_a_blocked_write_holds_up_no_hand_over(tmp_path: Path) -> None:
     assert log.read_text().split() == [str(k) for k in range(100)]
 
 
-@pytest.fixture
-def small_disk(tmp_path: Path) -> Iterator[Path]:
-    """A 64 KiB tmpfs (as root), unmounted after the test."""
-    mnt = tmp_path / "small"
-    mnt.mkdir()
-    r = subprocess.run(
-        ["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mnt)],
-        capture_output=True,
-        text=True,
-        check=False,
-    )
-    if r.returncode != 0:
-        pytest.skip(f"cannot mount a small tmpfs here: {r.stderr.strip() or r.returncode}")
-    yield mnt
-    subprocess.run(["umount", "-l", str(mnt)], check=False)
-
-
 def test_a_full_disk_is_raised_at_the_next_hand_over(small_disk: Path) -> None:
     writes = BackgroundWriter("test")
-    big = bytes(128 * 1024)  # twice the disk
+    big = bytes(192 * 1024)  # twice the disk
     writes.submit(partial(write_bytes_atomic, small_disk / "big", big))
     deadline = time.monotonic() + 10
     with pytest.raises(OSError, match="No space") as raised:  # noqa: PT012 (a hand-over later)
@@ -101,12 +82,12 @@ def test_rows_land_in_order_and_read_back(tmp_path: Path) -> None:
 
 def test_rows_on_a_full_disk_fail_at_the_close(small_disk: Path) -> None:
     rows = RowsWriter(small_disk / "truth.rows")
-    rows.append({"t": np.zeros(64 * 1024 // 8 * 2)})  # 128 KiB of rows
+    rows.append({"t": np.zeros(192 * 1024 // 8)})  # 192 KiB of rows: twice the disk
     with pytest.raises(OSError, match="No space") as raised:
         rows.close()
     assert raised.value.errno == errno.ENOSPC
     # removed once the complete records are elsewhere: the failed write does not matter then
     rows = RowsWriter(small_disk / "again.rows")
-    rows.append({"t": np.zeros(64 * 1024 // 8 * 2)})
+    rows.append({"t": np.zeros(192 * 1024 // 8)})
     rows.close(remove=True)
     assert not (small_disk / "again.rows").exists()
