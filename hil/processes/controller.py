@@ -110,7 +110,14 @@ from hil.processes.clock import (
 from hil.processes.drive_check import Row, compare, expected_nodes, mismatches, refusal
 from hil.results.background_writes import BackgroundWriter, replace_text, write_bytes_atomic
 from hil.results.references import LawReference
-from hil.results.rundir import CompactedRows, RowsWriter, json_bytes, reference_path, rows_path
+from hil.results.rundir import (
+    CompactedRows,
+    RowsWriter,
+    json_bytes,
+    reference_path,
+    rows_path,
+    save_records,
+)
 from hil.transport.bus import LOCKSTEP_POLL_US, recv_polling, send_burst
 from hil.transport.end_of_cycle import is_end_of_cycle, late_count
 from plant_emulator.build import build_plant
@@ -1181,16 +1188,9 @@ class ControllerProcess:
         with contextlib.suppress(OSError):  # the rows stay complete should the .npz not fit
             self._flush_records()
         columns: dict[str, Any] = self.records.columns()
-        try:
-            np.savez_compressed(
-                path, **columns, baseline_lateness_us=np.array(self.baseline_lateness_us)
-            )
-        except OSError:  # a full disk: no file cut short (the rows stay)
-            path.unlink(missing_ok=True)
-            raise
-        if self._rows is not None:
-            self._rows.close(remove=True)
-            self._rows = None
+        rows, self._rows = self._rows, None
+        baseline = np.array(self.baseline_lateness_us)
+        save_records(path, rows, **columns, baseline_lateness_us=baseline)
         if self.controller is not None:  # what the law followed, at the cycles it ran
             LawReference.of(self.controller, columns["t"]).save(reference_path(path))
         summary = {

@@ -101,7 +101,7 @@ from hil.processes.drive_data import ENCODER_RANGE_REVS, drive_parameters, encod
 from hil.processes.faults import FaultInjector, frame_class
 from hil.processes.lockstep_wire import LockstepWire
 from hil.results.fault_log import write_fault_log
-from hil.results.rundir import CompactedRows, RowsWriter, rows_path
+from hil.results.rundir import CompactedRows, RowsWriter, rows_path, save_records
 from hil.transport.bus import LOCKSTEP_POLL_US, recv_polling, send_burst
 from hil.transport.bus_load import CycleLoad, cycle_bits, cycle_load
 from hil.transport.end_of_cycle import end_of_cycle
@@ -962,16 +962,8 @@ class Emulator:
         with contextlib.suppress(OSError):
             self._flush_truth()
         columns: dict[str, Any] = self.truth.columns()
-        try:
-            np.savez_compressed(
-                path, **columns, joint_names=np.array(self.plant.mechanism.joint_names)
-            )
-        except OSError:  # a full disk: no file cut short (the rows stay)
-            Path(path).unlink(missing_ok=True)
-            raise
-        if self._rows is not None:
-            self._rows.close(remove=True)
-            self._rows = None
+        rows, self._rows = self._rows, None
+        save_records(path, rows, **columns, joint_names=np.array(self.plant.mechanism.joint_names))
 
 
 def _identity(bus: BusConfig, joint: str) -> dict[Any, Any]:

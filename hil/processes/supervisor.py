@@ -385,8 +385,10 @@ class ControllerStalls:
 
     The windows are in the run's time from t = 0, the controller's first cycle. That instant on
     the wall clock is read from the controller's progress file: it first writes it right after
-    cycle 0 (:meth:`hil.processes.controller.ControllerProcess._loop`), so its modification time
-    is t = 0 to within that cycle's compute (less than a period). A thread then waits for each
+    cycle 0 (:meth:`hil.processes.controller.ControllerProcess._loop`, by its file thread:
+    :mod:`hil.results.background_writes`), so its modification time is t = 0 to within that
+    cycle's compute and the hand-over to that thread (less than a period, where the disk does
+    not stall; where it does, the loop goes on regardless). A thread then waits for each
     window's wall time (``time.time()``, the clock of file times) and signals the process.
     What it did is written to ``log`` (JSON: per window ``index``, ``at_s``, ``duration_s``,
     ``stopped_s`` and ``continued_s``, the times it sent the signals from t = 0, null where it

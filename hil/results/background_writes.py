@@ -47,10 +47,10 @@ def replace_text(path: Path, text: str) -> None:
 class BackgroundWriter:
     """Runs the file writes handed over (:meth:`submit`) in one thread, in order.
 
-    The first :class:`OSError` a write raises (a full disk: ``ENOSPC``) ends the writing: later
-    writes are dropped, and the error is raised in the handing thread by the next :meth:`submit`,
-    by :meth:`check` or by :meth:`close`, so the loop fails as it would have at the write itself,
-    a write later.
+    The first error a write raises (an :class:`OSError`: a full disk, ``ENOSPC``) ends the
+    writing: later writes are dropped, and the error is raised in the handing thread by the next
+    :meth:`submit`, by :meth:`check` or by :meth:`close`, so the loop fails as it would have at
+    the write itself, a write later.
 
     Parameters
     ----------
@@ -62,7 +62,7 @@ class BackgroundWriter:
         self.name = name
         self._jobs: queue.SimpleQueue[Callable[[], object] | None] = queue.SimpleQueue()
         self._thread: threading.Thread | None = None
-        self._error: OSError | None = None
+        self._error: Exception | None = None
 
     def submit(self, write: Callable[[], object]) -> None:
         """Hand ``write`` (a callable making the system calls) to the thread; raises the error
@@ -94,5 +94,5 @@ class BackgroundWriter:
                 continue  # after a failed write, nothing more: the loop raises it
             try:
                 write()
-            except OSError as err:
+            except Exception as err:  # raised in the handing thread, whatever it is
                 self._error = err

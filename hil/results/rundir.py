@@ -29,6 +29,7 @@ report, which says what it lacks).
 
 from __future__ import annotations
 
+import contextlib
 import fnmatch
 import io
 import json
@@ -83,6 +84,7 @@ __all__ = [
     "reference_file",
     "reference_path",
     "rows_path",
+    "save_records",
     "sidecar_path",
     "summary_path",
     "trace_file",
@@ -272,9 +274,30 @@ class RowsWriter:
             if not remove:
                 raise
         finally:
-            self._file.close()
+            try:
+                self._file.close()  # flushes what a failed write left in the buffer: again
+            except OSError:
+                if not remove:
+                    raise
             if remove:
                 self.path.unlink(missing_ok=True)
+
+
+def save_records(path: Path, rows: RowsWriter | None, **arrays: Any) -> None:
+    """The complete records (``np.savez_compressed(path, **arrays)``), then the rows written as
+    the loop went (``rows``) removed. Where the ``.npz`` does not fit (a full disk), no file cut
+    short is left, and the rows stay in its place with every batch handed over written; the
+    error is raised."""
+    try:
+        np.savez_compressed(path, **arrays)
+    except OSError:
+        Path(path).unlink(missing_ok=True)
+        if rows is not None:
+            with contextlib.suppress(OSError):  # the .npz's error is the one to tell
+                rows.close()
+        raise
+    if rows is not None:
+        rows.close(remove=True)
 
 
 class CompactedRows:

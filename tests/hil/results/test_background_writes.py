@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from hil.results.background_writes import BackgroundWriter, write_bytes_atomic
-from hil.results.rundir import RowsWriter, load_rows
+from hil.results.rundir import RowsWriter, load_rows, save_records
 
 
 def _append_text(path: Path, text: str) -> None:
@@ -91,3 +91,46 @@ def test_rows_on_a_full_disk_fail_at_the_close(small_disk: Path) -> None:
     rows.append({"t": np.zeros(192 * 1024 // 8)})
     rows.close(remove=True)
     assert not (small_disk / "again.rows").exists()
+
+
+def test_any_error_of_a_write_is_raised_not_lost(tmp_path: Path) -> None:
+    """Not only an OSError: a write that raises anything ends the writing, and the handing
+    thread gets the error (a writer thread that died silently would drop every later write)."""
+    writes = BackgroundWriter("test")
+
+    def broken() -> None:
+        raise ValueError("I/O operation on closed file")
+
+    writes.submit(broken)
+    writes.submit(partial(_append_text, tmp_path / "after", "x"))
+    with pytest.raises(ValueError, match="closed file"):
+        writes.close()
+    assert not (tmp_path / "after").exists()  # dropped after the failed write
+
+
+def test_rows_removed_after_a_failed_small_batch(tmp_path: Path) -> None:
+    """A batch smaller than the file's buffer that fails (``/dev/full``: ENOSPC at the flush)
+    stays in the buffer; ``close(remove=True)`` (the complete records are elsewhere) must still
+    remove the rows, not raise at the buffer's second flush."""
+    if not Path("/dev/full").exists():
+        pytest.skip("no /dev/full here")
+    path = tmp_path / "control.rows"
+    path.symlink_to("/dev/full")
+    rows = RowsWriter(path)
+    rows.append({"t": np.zeros(8)})  # 64 bytes of rows, and the header
+    rows.close(remove=True)
+    assert not path.is_symlink()
+
+
+def test_rows_stay_complete_when_the_npz_does_not_fit(small_disk: Path) -> None:
+    """:func:`save_records` on a full disk: no ``.npz`` cut short, and the rows file holds every
+    batch handed over before it (they are waited for before the error is raised)."""
+    rows = RowsWriter(small_disk / "truth.rows")
+    for b in range(4):
+        rows.append({"t": np.arange(b * 100, b * 100 + 100, dtype=float)})
+    with pytest.raises(OSError, match="No space"):
+        save_records(small_disk / "truth.npz", rows, t=np.random.default_rng(0).random(40_000))
+    assert not (small_disk / "truth.npz").exists()
+    back = load_rows(small_disk / "truth.rows")
+    assert back is not None
+    np.testing.assert_array_equal(back["t"], np.arange(400, dtype=float))
