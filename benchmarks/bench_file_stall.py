@@ -27,6 +27,8 @@ from pathlib import Path
 import can
 import numpy as np
 
+from drives import cob_ids
+
 HERE = Path(__file__).resolve().parents[1]
 
 
@@ -54,7 +56,7 @@ def _one_run(tree: Path, out: Path, rate: float, duration: float) -> tuple[float
     )
     report = json.loads(done.stdout) if done.stdout.strip() else {}
     with can.LogReader(str(out / "frames.blf")) as reader:
-        syncs = np.array([m.timestamp for m in reader if m.arbitration_id == 0x080])
+        syncs = np.array([m.timestamp for m in reader if m.arbitration_id == cob_ids.SYNC])
     gap = float(np.diff(syncs).max()) if len(syncs) > 1 else float("nan")
     misses = int(report.get("deadline_misses", -1))
     return gap, misses, str(report.get("outcome", f"exit {done.returncode}"))

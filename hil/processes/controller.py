@@ -126,7 +126,6 @@ from plant_emulator.plant import CoupledPlant
 
 __all__ = ["ControllerProcess"]
 
-
 #: python-can buses whose receive timestamps are the host's wall clock (``time.time()``): on them
 #: a frame sent before a SYNC is told by its stamp
 WALL_CLOCK_BUSES = frozenset({"LoopbackBus", "SocketcanBus", "VirtualBus"})

@@ -245,17 +245,32 @@ class LockstepWire:
             arrivals += done
         self._babble_left = babble
         self._busy = busy
+        arrivals.sort()  # by (arrival, seq), likewise
+        return self._settle(arrivals, start, deadline, next_sync, missing, extra_compute_s)
+
+    def _settle(
+        self,
+        arrivals: list[tuple[float, int, can.Message]],
+        start: float,
+        deadline: float,
+        next_sync: float,
+        missing: bool,
+        extra_compute_s: float,
+    ) -> tuple[list[can.Message], list[can.Message]]:
+        """The end of a burst: the frames by their ``(arrival, seq, frame)``, in that order, into
+        those in the cycle, those after its deadline (late) and those of a later cycle (pending);
+        the master's RPDOs' time (at the last TPDO's arrival, or at the deadline where a TPDO of
+        the cycle is missing), ``start`` where there is no TPDO."""
         missing |= self._starved_tpdo
         self._starved_tpdo = False
-        arrivals.sort()  # by (arrival, seq), likewise
         in_cycle: list[can.Message] = []
         late: list[can.Message] = []
         read_end = start
         for arrival, seq, msg in arrivals:
             if arrival <= deadline:
                 in_cycle.append(msg)
-                if _is_tpdo(msg):
-                    read_end = max(read_end, arrival)
+                if arrival > read_end and _is_tpdo(msg):
+                    read_end = arrival
             elif arrival <= next_sync:
                 late.append(msg)
                 missing |= _is_tpdo(msg)
@@ -294,33 +309,18 @@ class LockstepWire:
         # wire time, so in that order
         keyed.sort()
         seq0 = self._seq
-        busy = read_end = start
-        in_cycle: list[can.Message] = []
-        late: list[can.Message] = []
-        pending: list[tuple[float, int, can.Message]] = []
+        busy = start
+        arrivals: list[tuple[float, int, can.Message]] = []
         for _, _, i, msg in keyed:
             busy += self._wire_s(msg)
-            if busy <= deadline:
-                in_cycle.append(msg)
-                if _is_tpdo(msg):
-                    read_end = busy
-            elif busy <= next_sync:
-                late.append(msg)
-                missing |= _is_tpdo(msg)
-            else:
-                pending.append((busy, seq0 + i, msg))
-                missing |= _is_tpdo(msg)
+            arrivals.append((busy, seq0 + i, msg))
         for msg in frames:
             ready_of[msg.arbitration_id & 0x7F] = start
         self._seq = seq0 + len(frames)
-        self._pending = pending
         self._babble_left = []
         self._busy = busy
-        missing |= self._starved_tpdo
-        self._starved_tpdo = False
-        self.late += len(late)
-        self._rpdo_at = (deadline if missing else read_end) + self.compute_s + extra_compute_s
-        return in_cycle, late
+        # nothing was pending (a condition of this path): _settle adds this cycle's
+        return self._settle(arrivals, start, deadline, next_sync, missing, extra_compute_s)
 
     def _babble_frames(self, t: float, next_sync: float) -> list[tuple[float, int]]:
         """The babbling nodes' frames ready in the cycle from ``t``: (ready, identifier)."""

@@ -177,12 +177,8 @@ def save_figure(fig: Figure, path: Path, dpi: int = DPI) -> None:
     """``fig.savefig(path, dpi=dpi)``, now or, inside :func:`rendering`, when that ends (with
     the other figures drawn inside it, in parallel)."""
     if _PENDING:
-        _PENDING[-1].append((functools.partial(_savefig, fig, path, dpi), len(fig.axes)))
+        _PENDING[-1].append((functools.partial(fig.savefig, path, dpi=dpi), len(fig.axes)))
         return
-    fig.savefig(path, dpi=dpi)
-
-
-def _savefig(fig: Figure, path: Path, dpi: int) -> None:
     fig.savefig(path, dpi=dpi)
 
 
