@@ -1,10 +1,11 @@
 """What timing one frame costs the lockstep wire model: ``hil.transport.bus_load.wire_bits``
-(tables and integers) against the bus timing model's ``frame_bits`` (lists of bits), which it
-equals (tests/hil/transport/test_bus_load.py), side by side.
+(tables and integers) and its compiled twin ``hil.transport.wire_bits_jit.fast_wire_bits`` (what
+the wire model uses where the plant runs compiled) against the bus timing model's ``frame_bits``
+(lists of bits), which both equal (tests/hil/transport/test_bus_load.py), side by side.
 
 Run: ``.venv/bin/python benchmarks/bench_wire_bits.py`` (a few seconds). Prints, for an 8-byte
 TPDO, a SYNC and an 8-byte extended frame, the median µs per call of each (uncached) and the
-ratio.
+ratios to ``frame_bits``.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import timeit
 
 from hil.transport.bus_load import wire_bits
 from hil.transport.bus_timing import Frame, frame_bits
+from hil.transport.wire_bits_jit import fast_wire_bits
 
 FRAMES = {
     "TPDO 0x181, 8 bytes": (0x181, bytes([0x37, 0x12, 0x00, 0x00, 0xFE, 0xFF, 0x10, 0x02]), False),
@@ -31,12 +33,17 @@ def _median_us(func: object) -> float:
 
 def main() -> None:
     fast = wire_bits.__wrapped__  # the computation, not the cache
-    print(f"{'frame':24} {'frame_bits µs':>14} {'wire_bits µs':>13} {'ratio':>6}")
+    print(
+        f"{'frame':24} {'frame_bits µs':>14} {'wire_bits µs':>13} {'ratio':>6}"
+        f" {'compiled µs':>12} {'ratio':>6}"
+    )
     for name, (can_id, data, ext) in FRAMES.items():
-        assert fast(can_id, data, ext) == frame_bits(Frame(can_id, data, is_extended_id=ext))
+        bits = frame_bits(Frame(can_id, data, is_extended_id=ext))
+        assert fast(can_id, data, ext) == bits == fast_wire_bits(can_id, data, ext)
         ref = _median_us(lambda: frame_bits(Frame(can_id, data, is_extended_id=ext)))  # noqa: B023
         new = _median_us(lambda: fast(can_id, data, ext))  # noqa: B023
-        print(f"{name:24} {ref:14.2f} {new:13.2f} {ref / new:5.1f}x")
+        jit = _median_us(lambda: fast_wire_bits(can_id, data, ext))  # noqa: B023
+        print(f"{name:24} {ref:14.2f} {new:13.2f} {ref / new:5.1f}x {jit:12.2f} {ref / jit:5.1f}x")
 
 
 if __name__ == "__main__":

@@ -142,7 +142,9 @@ class ControlCycle:
         else:
             pos, vel = est.update(q, tau_meas, dt)
         vel_fd = self.fd.update(q, dt) if self._started else np.zeros(len(pos))
-        measured = pos if q is None else np.where(np.isfinite(q), q, pos)
+        measured = (
+            pos if q is None else q if np.isfinite(q).all() else np.where(np.isfinite(q), q, pos)
+        )
         position = pos + vel * self.actuation_delay if self.actuation_delay else measured
         bias = est.bias
         missing = np.isnan(tau_meas)

@@ -730,4 +730,4 @@ class FiniteDifference:
         z = np.array(position, dtype=float)
         v = (z - self._prev) / (self.period if dt is None else dt)
         self._prev = z
-        return np.where(np.isfinite(v), v, 0.0)
+        return v if np.isfinite(v).all() else np.where(np.isfinite(v), v, 0.0)

@@ -103,7 +103,7 @@ from hil.processes.lockstep_wire import LockstepWire
 from hil.results.fault_log import write_fault_log
 from hil.results.rundir import CompactedRows, RowsWriter, rows_path, save_records
 from hil.transport.bus import LOCKSTEP_POLL_US, recv_polling, send_burst
-from hil.transport.bus_load import CycleLoad, cycle_bits, cycle_load
+from hil.transport.bus_load import CycleLoad, cycle_bits, cycle_load, wire_bits
 from hil.transport.end_of_cycle import end_of_cycle
 from plant_emulator.build import build_plant, initial_state
 from plant_emulator.drive import IdealTorqueDrive, ServoDrive
@@ -227,7 +227,7 @@ class Emulator:
         self.mode: Mode = mode
         self.sync_watchdog_s = float(sync_watchdog_s)
         self.plant = build_plant(variant.plant)
-        self.plant.warm_up()  # the compiled step loaded now, not in the first SYNC
+        compiled = self.plant.warm_up()  # the compiled step loaded now, not in the first SYNC
         self.x = initial_state(self.plant, variant.plant)
         self.period = variant.control.period_s
         mech = self.plant.mechanism
@@ -361,6 +361,9 @@ class Emulator:
                 compute_s=variant.control.compute_us * 1e-6,
                 delay_of=None if self.faults is None else self.faults.delay_s,
                 retries_of=None if self.faults is None else self.faults.retries_of,
+                # compiled where numba runs for the plant already (its first use in a process
+                # costs some 0.3 s: more than a short run of a plant on the numpy path gains)
+                bits_of=_frame_bits(compiled),
             )
             if mode == "lockstep"
             else None
@@ -625,17 +628,21 @@ class Emulator:
         loops = [LoopState(st.integral, st.ramp) for st in self._loops]  # deepcopy costs 30 µs
         external = self._external_torque(self._t_phys)
         x, u, jam = self._advance(self.x, loops, t_next - self._t_phys, external)
-        self._pre = (commands, t_next, x, u, loops, jam)
+        # and what the nodes sample of that state (:meth:`_state_list`, :meth:`_joint_torques`)
+        tau = self.plant.joint_torque(x, u)
+        self._pre = (commands, t_next, x, u, loops, jam, (x.tolist(), tau, tau.tolist()))
 
     def _take_precomputed(self, t: float) -> bool:
         pre, self._pre = self._pre, None
         if pre is None or not self.released:
             return False
-        commands, t_pre, x, u, loops, jam = pre
+        commands, t_pre, x, u, loops, jam, (x_list, tau, tau_list) = pre
         if t_pre != t or commands != tuple(d.command for d in self.drives):
             return False
         self.simulated_s += t - self._t_phys
         self.x, self._u, self._loops, self._t_phys = x, u, loops, t
+        self._x_list, self._x_list_of = x_list, x
+        self._tau, self._tau_list, self._tau_of = tau, tau_list, x
         self._jam(jam)
         return True
 
@@ -964,6 +971,17 @@ class Emulator:
         columns: dict[str, Any] = self.truth.columns()
         rows, self._rows = self._rows, None
         save_records(path, rows, **columns, joint_names=np.array(self.plant.mechanism.joint_names))
+
+
+def _frame_bits(compiled: bool) -> Callable[[int, bytes, bool], int]:
+    """The lockstep wire's count of a frame's bits: compiled (loaded now, not in the first
+    cycle) where ``compiled``, else :func:`~hil.transport.bus_load.wire_bits`."""
+    if not compiled:
+        return wire_bits
+    from hil.transport.wire_bits_jit import fast_wire_bits
+
+    fast_wire_bits(SYNC_COB_ID, b"", False)
+    return fast_wire_bits
 
 
 def _identity(bus: BusConfig, joint: str) -> dict[Any, Any]:

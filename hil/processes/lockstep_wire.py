@@ -138,8 +138,10 @@ class LockstepWire:
         compute_s: float,
         delay_of: DelayOf | None = None,
         retries_of: Callable[[can.Message], int] | None = None,
+        bits_of: Callable[[int, bytes, bool], int] = wire_bits,
     ) -> None:
         self.period = float(period_s)
+        self._bits_of = bits_of
         self.bitrate = float(bitrate)
         self.compute_s = float(compute_s)
         self.delay_of = delay_of
@@ -169,7 +171,7 @@ class LockstepWire:
         self._starved_tpdo = False
 
     def _wire_s(self, msg: can.Message) -> float:
-        return wire_bits(msg.arbitration_id, bytes(msg.data), msg.is_extended_id) / self.bitrate
+        return self._bits_of(msg.arbitration_id, bytes(msg.data), msg.is_extended_id) / self.bitrate
 
     def burst(
         self, t: float, frames: list[can.Message], *, missing: bool, extra_compute_s: float = 0.0
