@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
+import math
 from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -37,9 +38,24 @@ __all__ = [
     "Regulating",
     "TipPath",
     "Tracking",
+    "all_finite",
+    "any_nan",
     "load_controller_class",
     "wrap_angle",
 ]
+
+
+def any_nan(a: FloatArray) -> bool:
+    """Whether the 1-D float array ``a`` holds a NaN, as ``np.isnan(a).any()`` says, on its
+    Python floats: on a joint vector that costs a quarter (numpy's reduction dispatch: 2.5
+    against 0.55 µs, timeit), and the control cycle asks it of every sample."""
+    return any(map(math.isnan, a.tolist()))
+
+
+def all_finite(a: FloatArray) -> bool:
+    """Whether every element of the 1-D float array ``a`` is finite, as ``np.isfinite(a).all()``
+    says (see :func:`any_nan`)."""
+    return all(map(math.isfinite, a.tolist()))
 
 
 def wrap_angle(a: FloatArray | float) -> Any:
@@ -205,7 +221,13 @@ class Controller(ABC):
         lim = self.plant.torque_limit
         tau = np.minimum(np.maximum(cmd.torque, -lim), lim)  # np.clip costs 4x more here
         self.cycles += 1
-        if (tau != cmd.torque).any():  # the method: np.any's dispatch costs 3 us more here
+        raw = cmd.torque
+        # as floats: 0.25 µs against 1.8 for (tau != raw).any() (NaN unequal either way)
+        if (
+            tau.tolist() != raw.tolist()
+            if isinstance(raw, np.ndarray) and raw.shape == tau.shape
+            else bool(np.any(tau != raw))
+        ):
             self.saturated_cycles += 1
             return Commands(tau, cmd.signals)
         return cmd

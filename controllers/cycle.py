@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controllers.base import Commands, Controller, JointStates
+from controllers.base import Commands, Controller, JointStates, all_finite, any_nan
 from controllers.estimator import FiniteDifference, VelocityEstimator
 from plant_emulator.mechanisms.base import FloatArray
 
@@ -142,13 +142,14 @@ class ControlCycle:
         else:
             pos, vel = est.update(q, tau_meas, dt)
         vel_fd = self.fd.update(q, dt) if self._started else np.zeros(len(pos))
-        measured = (
-            pos if q is None else q if np.isfinite(q).all() else np.where(np.isfinite(q), q, pos)
-        )
+        measured = pos if q is None else q if all_finite(q) else np.where(np.isfinite(q), q, pos)
         position = pos + vel * self.actuation_delay if self.actuation_delay else measured
         bias = est.bias
-        missing = np.isnan(tau_meas)
-        tau_law = np.where(missing, self._tau_last, tau_meas) if missing.any() else tau_meas
+        tau_law = (
+            np.where(np.isnan(tau_meas), self._tau_last, tau_meas)
+            if any_nan(tau_meas)
+            else tau_meas
+        )
         self._tau_last = tau_law
         states = JointStates(t, position, vel, tau_law, bias)
         if not self._started:

@@ -56,6 +56,7 @@ from typing import Protocol
 
 import numpy as np
 
+from controllers.base import all_finite, any_nan
 from hil.core.errors import ConfigError
 from plant_emulator.drive import ServoDrive
 from plant_emulator.mechanisms.base import FloatArray
@@ -464,7 +465,7 @@ class _TorqueInputBase:
         """The measured joint torques (N·m), the last known where one is missing (NaN)."""
         if torque is not None:
             tau = np.asarray(torque, dtype=float)
-            self._tau = np.where(np.isnan(tau), self._tau, tau) if np.isnan(tau).any() else tau
+            self._tau = np.where(np.isnan(tau), self._tau, tau) if any_nan(tau) else tau
         return self._tau
 
     def _accelerations(
@@ -696,7 +697,7 @@ class FastTorqueInputEstimator(_TorqueInputBase):
             y = z - X[0]
             k = self._k if self._k < len(self._S) else -1
             s = self._S[k]
-            if np.isnan(y).any():  # a joint's sample missing: that joint predicted alone
+            if any_nan(y):  # a joint's sample missing: that joint predicted alone
                 if np.isnan(y).all():
                     self.nis = np.full(self.n, np.nan)
                     self._X = X
@@ -730,4 +731,4 @@ class FiniteDifference:
         z = np.array(position, dtype=float)
         v = (z - self._prev) / (self.period if dt is None else dt)
         self._prev = z
-        return v if np.isfinite(v).all() else np.where(np.isfinite(v), v, 0.0)
+        return v if all_finite(v) else np.where(np.isfinite(v), v, 0.0)

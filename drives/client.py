@@ -399,6 +399,21 @@ class _Rx:
     number: int
     codec: PdoCodec
     names: tuple[str, ...]
+    #: the decoded values (None appended) in the order of Feedback's signals: a Feedback made
+    #: positionally costs half of one from keywords (a master decodes every TPDO of every
+    #: cycle); None where a name is no Feedback signal or comes twice (the keywords then)
+    pick: Callable[[tuple[int | None, ...]], tuple[int | None, ...]] | None = None
+
+    @classmethod
+    def of(cls, number: int, codec: PdoCodec) -> _Rx:
+        names = codec.names
+        signals = Feedback._fields[3:]
+        pick = None
+        if set(names) <= set(signals) and len(set(names)) == len(names):
+            pick = operator.itemgetter(
+                *(names.index(f) if f in names else len(names) for f in signals)
+            )
+        return cls(number, codec, names, pick)
 
 
 @dataclass(frozen=True, slots=True)
@@ -515,7 +530,7 @@ class NodeClient:
             if cfg is not None:
                 cob = cfg.cob_id if cfg.cob_id is not None else cob_ids.tpdo(nid, number)
                 codec = PdoCodec(f"TPDO{number} of node {nid}", cfg.entries())
-                self._rx[cob] = _Rx(number, codec, codec.names)
+                self._rx[cob] = _Rx.of(number, codec)
         for number, cfg in enumerate(config.rpdos, 1):
             if cfg is not None:
                 cob = cfg.cob_id if cfg.cob_id is not None else cob_ids.rpdo(nid, number)
@@ -581,6 +596,10 @@ class NodeClient:
                 f"{self.config.node_id}"
             )
         values = rx.codec.decode(msg.data)
+        if rx.pick is not None:
+            return Feedback(
+                self.config.node_id, rx.number, msg.timestamp, *rx.pick((*values, None))
+            )
         return Feedback(
             self.config.node_id,
             rx.number,

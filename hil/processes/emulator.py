@@ -353,6 +353,8 @@ class Emulator:
         ]
         self._x_list_of: FloatArray | None = None
         self._x_list: list[float] = []
+        #: a frame's bits on the wire (the cycles' bus load; the lockstep wire's timing)
+        self._bits_of = _frame_bits(compiled)
         #: lockstep: the wire's timing (None in realtime; hil.processes.lockstep_wire)
         self._wire = (
             LockstepWire(
@@ -363,7 +365,7 @@ class Emulator:
                 retries_of=None if self.faults is None else self.faults.retries_of,
                 # compiled where numba runs for the plant already (its first use in a process
                 # costs some 0.3 s: more than a short run of a plant on the numpy path gains)
-                bits_of=_frame_bits(compiled),
+                bits_of=self._bits_of,
             )
             if mode == "lockstep"
             else None
@@ -951,7 +953,7 @@ class Emulator:
     def _close_cycle(self, frames: list[tuple[int, bytes, bool]]) -> None:
         """A cycle's frames, counted and timed on the wire (then let go)."""
         self._cycle_counts.append(len(frames))
-        self._cycle_bits.append(cycle_bits(frames))
+        self._cycle_bits.append(cycle_bits(frames, self._bits_of))
 
     def _next_cycle(self) -> None:
         """A period without a SYNC begins (the lockstep watchdog's)."""
@@ -974,8 +976,9 @@ class Emulator:
 
 
 def _frame_bits(compiled: bool) -> Callable[[int, bytes, bool], int]:
-    """The lockstep wire's count of a frame's bits: compiled (loaded now, not in the first
-    cycle) where ``compiled``, else :func:`~hil.transport.bus_load.wire_bits`."""
+    """The count of a frame's bits (the lockstep wire's timing, every cycle's bus load):
+    compiled (loaded now, not in the first cycle) where ``compiled``, else
+    :func:`~hil.transport.bus_load.wire_bits`."""
     if not compiled:
         return wire_bits
     from hil.transport.wire_bits_jit import fast_wire_bits

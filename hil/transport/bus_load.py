@@ -10,7 +10,7 @@ SYNC's COB-ID (``drives.cob_ids.SYNC`` on this bench).
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -138,11 +138,14 @@ def cycle_load(frames: int, bits: int, *, bitrate: float, period: float) -> Cycl
     return CycleLoad(frames, bits, 100.0 * t / period, t <= period)
 
 
-def cycle_bits(frames: Iterable[tuple[int, bytes, bool]]) -> int:
+def cycle_bits(
+    frames: Iterable[tuple[int, bytes, bool]],
+    bits_of: Callable[[int, bytes, bool], int] = wire_bits,
+) -> int:
     """The wire bits of one cycle's frames, given as ``(id, data, extended)`` (counted as each
     cycle closes: the emulator's wire account and a frames log's, no frame kept past its
-    cycle)."""
-    return sum(wire_bits(i, d, e) for i, d, e in frames)
+    cycle), by ``bits_of`` (:func:`wire_bits`, or its compiled twin)."""
+    return sum(bits_of(i, d, e) for i, d, e in frames)
 
 
 def frames_by_cycle(
