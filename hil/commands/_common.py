@@ -25,6 +25,7 @@ from hil.transport.bus import LOCKSTEP_POLL_US
 __all__ = [
     "add_after_argument",
     "add_bus_config_argument",
+    "add_cpu_argument",
     "add_recording_arguments",
     "add_scenario_arguments",
     "bus_config_of",
@@ -157,10 +158,26 @@ def start_child(
     from hil.transport.bus import BusSpec, default_bus_spec
 
     setup_logging(role)
+    if getattr(args, "cpu", None) is not None:
+        from hil.processes.clock import pin_to_cpu
+
+        pin_to_cpu(args.cpu)
     stop = install_stop_handlers()
     scenario, variant = select_variant(args)
     spec = BusSpec.parse(args.bus) if args.bus else default_bus_spec()
     return stop, scenario, variant, spec
+
+
+def add_cpu_argument(p: argparse.ArgumentParser) -> None:
+    """``--cpu N``: the process runs on CPU N only (``hil run`` puts a lockstep run's emulator
+    and controller, which poll the bus, on two CPUs of their own)."""
+    p.add_argument(
+        "--cpu",
+        type=int,
+        metavar="N",
+        help="run on CPU N only (hil run gives a lockstep run's emulator and controller a CPU "
+        "each: they poll the bus, and one moving onto the other's CPU costs both)",
+    )
 
 
 def add_after_argument(p: argparse.ArgumentParser, what: str) -> None:

@@ -18,6 +18,7 @@ from typing import Any
 from hil.commands._common import (
     add_after_argument,
     add_bus_config_argument,
+    add_cpu_argument,
     add_recording_arguments,
     add_scenario_arguments,
     bus_config_of,
@@ -55,6 +56,7 @@ def register(sub: Any, name: str, help_text: str) -> None:
     )
     p.add_argument("--progress", type=Path, help="keep 'cycles_done cycles_planned' in this file")
     add_after_argument(p, "its first frame (the design model built)")
+    add_cpu_argument(p)
     p.add_argument(
         "--process-file",
         type=Path,

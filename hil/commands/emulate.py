@@ -19,6 +19,7 @@ from typing import Any
 from hil.commands._common import (
     add_after_argument,
     add_bus_config_argument,
+    add_cpu_argument,
     add_recording_arguments,
     add_scenario_arguments,
     bus_config_of,
@@ -46,6 +47,7 @@ def register(sub: Any, name: str, help_text: str) -> None:
     p.add_argument("--truth", type=Path, help="write the true states here (.npz) at exit")
     p.add_argument("--ready-file", type=Path, help="touch this file once the nodes are on the bus")
     add_after_argument(p, "the nodes boot (the plant built, its compiled step loaded)")
+    add_cpu_argument(p)
     p.add_argument(
         "--process-file",
         type=Path,

@@ -78,6 +78,15 @@ def register(sub: Any, name: str, help_text: str) -> None:
         "--no-recording", action="store_true", help="write no rerun recording (.rrd files)"
     )
     p.add_argument(
+        "--pin",
+        choices=("auto", "none"),
+        default="auto",
+        help="lockstep with polling: auto (default) runs the emulator and the controller on a "
+        "CPU each, the two least busy as the run starts (they poll the bus: one moving onto "
+        "the other's CPU costs both); none leaves them to the OS (as --poll-us 0 and realtime "
+        "do)",
+    )
+    p.add_argument(
         "--plots",
         choices=("all", "none"),
         default="all",
@@ -145,6 +154,8 @@ class RunPlan:
     rate: float | None = None
     #: lockstep polling of the emulator and the controller, µs (None: their default)
     poll_us: float | None = None
+    #: the CPUs of the emulator and the controller (None: the OS's choice; :func:`run_cpus`)
+    cpus: tuple[int, int] | None = None
     extra_control: list[str] = field(default_factory=list)
     #: the run's rerun recording id (None: no recording); each child writes its own .rrd of it
     recording_id: str | None = None
@@ -237,6 +248,7 @@ class RunPlan:
                 *("--process-file", str(out / process_file("emulator"))),
                 # lockstep: a controller that dies leaves the drives' reaction to emulate
                 *("--lost-master-s", repr(LOST_MASTER_S)),
+                *(("--cpu", str(self.cpus[0])) if self.cpus is not None else ()),
                 *("--after", str(out / ready_file("recorder"))),
                 *(("--faults", str(self.faults)) if self.faults is not None else ()),
                 *(("--no-faults",) if self.no_faults else ()),
@@ -256,6 +268,7 @@ class RunPlan:
                 *("--out", str(out / CONTROL), "--progress", str(out / PROGRESS)),
                 *("--after", str(out / ready_file("emulator"))),
                 *("--process-file", str(out / process_file("controller"))),
+                *(("--cpu", str(self.cpus[1])) if self.cpus is not None else ()),
                 *self.recording_args("controller"),
                 *self.extra_control,
             ],
@@ -285,6 +298,9 @@ def run(args: argparse.Namespace) -> int:
     from plant_emulator.build import build_plant
 
     started = time.monotonic()
+    from hil.processes.clock import cpu_times
+
+    cpus_before = cpu_times()  # how busy each CPU is from here to the plan (--pin auto)
     scenario, variant = select_variant(args)
     if args.bus_config is not None:  # a bad bus file is named before any process starts
         from hil.commands._common import bus_config_of
@@ -372,6 +388,7 @@ def run(args: argparse.Namespace) -> int:
         duration=args.duration,
         rate=args.rate,
         poll_us=args.poll_us,
+        cpus=run_cpus(args, cpus_before),
         recording_id=rid,
         viewer_url=viewer_url,
         bus_config=args.bus_config,
@@ -460,6 +477,25 @@ def run(args: argparse.Namespace) -> int:
     if report["outcome"] != "ok":
         return 1
     return 3 if report.get("spec_failed") else 0
+
+
+def run_cpus(
+    args: argparse.Namespace, before: dict[int, tuple[int, int]] | None
+) -> tuple[int, int] | None:
+    """The CPUs of the emulator and the controller (``--pin auto``): in lockstep with polling,
+    the two least busy since ``before`` (:func:`~hil.processes.clock.cpu_times`) of those this
+    process may run on; None (the OS's choice) with ``--pin none``, ``--poll-us 0`` (the
+    processes sleep: a sweep's points run side by side), in realtime, or on fewer than two
+    CPUs. Two polling processes on one CPU, or one moving onto the other's, cost a lockstep
+    gymnast run's loop 8 % (this 2-core VM, medians of 4 alternating runs)."""
+    from hil.processes.clock import cpu_times, least_busy_cpus
+
+    if args.pin == "none" or args.mode != "lockstep" or args.poll_us <= 0:
+        return None
+    if not hasattr(os, "sched_getaffinity"):
+        return None
+    pair = least_busy_cpus(before, cpu_times(), set(os.sched_getaffinity(0)))
+    return None if pair is None else (pair[0], pair[1])
 
 
 def _stalls(variant: Variant, out: Path) -> Any:

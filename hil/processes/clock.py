@@ -4,7 +4,8 @@
 ``sleep(period)``), so errors never accumulate; an overrun is counted and the schedule resumes at
 the next deadline still ahead. :class:`SimClock` is the simulated time of lockstep runs: it moves
 only when told to. :func:`realtime_settings` asks the OS for what keeps a loop on time and says
-what it got.
+what it got. :func:`least_busy_cpus` and :func:`pin_to_cpu` put a lockstep run's two polling
+processes on CPUs of their own.
 """
 
 from __future__ import annotations
@@ -14,13 +15,19 @@ import gc
 import os
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
+
+from hil.core.errors import ConfigError
 
 __all__ = [
     "FixedRateClock",
     "RealtimeSettings",
     "SimClock",
+    "cpu_times",
     "idle_priority",
+    "least_busy_cpus",
     "normal_priority",
+    "pin_to_cpu",
     "process_settings",
     "realtime_settings",
     "restore_settings",
@@ -171,6 +178,67 @@ def process_settings() -> dict[str, object]:
     except (OSError, AttributeError):
         out["affinity"] = None
     return out
+
+
+def cpu_times(stat: Path = Path("/proc/stat")) -> dict[int, tuple[int, int]] | None:
+    """Per CPU, ``(busy, total)`` clock ticks since boot (``/proc/stat``: idle and iowait are
+    not busy); None where the file cannot be read (not Linux)."""
+    try:
+        text = stat.read_text(encoding="ascii")
+    except OSError:
+        return None
+    out: dict[int, tuple[int, int]] = {}
+    for line in text.splitlines():
+        name, _, rest = line.partition(" ")
+        if not (name.startswith("cpu") and name[3:].isdigit()):
+            continue
+        ticks = [int(v) for v in rest.split()[:8]]  # user nice system idle iowait irq softirq steal
+        idle = sum(ticks[3:5])
+        out[int(name[3:])] = (sum(ticks) - idle, sum(ticks))
+    return out
+
+
+def least_busy_cpus(
+    before: dict[int, tuple[int, int]] | None,
+    after: dict[int, tuple[int, int]] | None,
+    allowed: set[int],
+    n: int = 2,
+) -> list[int] | None:
+    """The ``n`` CPUs of ``allowed`` least busy between two :func:`cpu_times` samples (pure; the
+    lower number first among equals, which is also the order where no tick passed between the
+    samples); None where fewer than ``n`` are allowed or a sample is missing."""
+    if before is None or after is None:
+        return None
+    load = {}
+    for cpu in allowed:
+        if cpu not in before or cpu not in after:
+            continue
+        busy = after[cpu][0] - before[cpu][0]
+        total = after[cpu][1] - before[cpu][1]
+        load[cpu] = busy / total if total > 0 else 0.0
+    if len(load) < n:
+        return None
+    return sorted(load, key=lambda cpu: (load[cpu], cpu))[:n]
+
+
+def pin_to_cpu(cpu: int) -> None:
+    """Run the calling process on CPU ``cpu`` only.
+
+    Raises
+    ------
+    ConfigError
+        ``cpu`` is not one this process may run on (the message lists those), or the OS has
+        no CPU affinity.
+    """
+    if not hasattr(os, "sched_setaffinity"):
+        raise ConfigError(f"--cpu {cpu}: this OS sets no CPU affinity")
+    allowed = sorted(os.sched_getaffinity(0))
+    if cpu not in allowed:
+        raise ConfigError(
+            f"--cpu {cpu}: not one of the CPUs this process may run on "
+            f"({', '.join(map(str, allowed))})"
+        )
+    os.sched_setaffinity(0, {cpu})
 
 
 def normal_priority() -> None:

@@ -116,6 +116,20 @@ def test_the_report_says_where_the_wall_time_went(motor_lockstep: Any) -> None:
     assert "Where the wall time went: offline" in (out / "report.md").read_text()
 
 
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="one CPU: nothing to pin apart")
+def test_lockstep_runs_the_emulator_and_the_controller_on_a_cpu_each(motor_lockstep: Any) -> None:
+    """They poll the bus: each on a CPU of its own (the report's processes say so, as each
+    process found itself); the recorder and the supervisor are left to the OS."""
+    _, report, _ = motor_lockstep
+    procs = report["processes"]
+    allowed = sorted(os.sched_getaffinity(0))
+    (emulator,), (controller,) = procs["emulator"]["affinity"], procs["controller"]["affinity"]
+    assert emulator != controller
+    assert {emulator, controller} <= set(allowed)
+    assert procs["recorder"]["affinity"] == allowed
+    assert procs["supervisor"]["affinity"] == allowed
+
+
 def test_lockstep_frames_every_cycle(motor_lockstep: Any) -> None:
     """One SYNC per control cycle, and every node's TPDO in every cycle, in the frames log."""
     _, report, out = motor_lockstep
@@ -151,9 +165,14 @@ def test_gymnast_lockstep_all_nodes_every_cycle(tmp_path: Path) -> None:
         "--out",
         str(out),
         "--no-offline",
+        "--pin",
+        "none",
     )
     assert report["outcome"] == "ok", report.get("error")
     assert report["variant"] == "servo_coupled"
+    allowed = sorted(os.sched_getaffinity(0))  # --pin none: the OS's choice, for both
+    assert report["processes"]["emulator"]["affinity"] == allowed
+    assert report["processes"]["controller"]["affinity"] == allowed
     cycles = _cycles_of(out / "frames.blf")
     for k, ids in enumerate(cycles[: report["cycles"]]):
         assert {0x181, 0x182, 0x183, 0x184} <= set(ids), f"cycle {k}: {sorted(map(hex, ids))}"
@@ -188,6 +207,10 @@ def test_short_realtime_run_gives_a_complete_report(tmp_path: Path) -> None:
     assert isinstance(report["deadline_misses"], int)
     assert isinstance(report["missing_frames"], int)
     assert report["realtime_settings"]["gc_disabled"] is True
+    # realtime pins nothing (--pin is lockstep's, where the two processes poll)
+    allowed = sorted(os.sched_getaffinity(0))
+    assert report["processes"]["emulator"]["affinity"] == allowed
+    assert report["processes"]["controller"]["affinity"] == allowed
     assert report["frames_logged"] > 3 * report["cycles"]  # SYNC, TPDO, RPDO each cycle, + start-up
     assert code in (0, 3)  # a noisy host may miss deadlines: then the spec says so
 
