@@ -460,9 +460,9 @@ class TruthLog:
         rec.send_columns(
             f"{p}mechanism/links",
             indexes=idx,
-            columns=rr.LineStrips2D.columns(strips=[s for d in draws for s in d.links]).partition(
-                [len(d.links) for d in draws]
-            ),
+            columns=rr.LineStrips2D.columns(
+                strips=_strips([s for d in draws for s in d.links])
+            ).partition([len(d.links) for d in draws]),
         )
         rec.send_columns(
             f"{p}mechanism/joints",
@@ -476,7 +476,7 @@ class TruthLog:
                 f"{p}mechanism/bucket",
                 indexes=idx,
                 columns=rr.LineStrips2D.columns(
-                    strips=[s for d in draws for s in d.tool]
+                    strips=_strips([s for d in draws for s in d.tool])
                 ).partition([len(d.tool) for d in draws]),
             )
         if draws[0].tip is not None:
@@ -508,6 +508,15 @@ class TruthLog:
                 rr.LineStrips2D([np.vstack(self._path)], colors=[_TIP], radii=0.002),
                 static=True,
             )
+
+
+def _strips(strips: list[FloatArray]) -> list[FloatArray] | FloatArray:
+    """Line strips for ``LineStrips2D``: stacked into one array where all have one shape
+    (rerun converts that in one piece; a list strip by strip: 150 ms of a 10 s gymnast run's
+    2000 drawings, py-spy), else the list."""
+    if strips and all(s.shape == strips[0].shape for s in strips):
+        return np.stack(strips)
+    return strips
 
 
 class ControllerLog:
