@@ -46,16 +46,16 @@ __all__ = [
 
 
 def any_nan(a: FloatArray) -> bool:
-    """Whether the 1-D float array ``a`` holds a NaN, as ``np.isnan(a).any()`` says, on its
+    """Whether the float array ``a`` holds a NaN, as ``np.isnan(a).any()`` says, on its
     Python floats: on a joint vector that costs a quarter (numpy's reduction dispatch: 2.5
     against 0.55 µs, timeit), and the control cycle asks it of every sample."""
-    return any(map(math.isnan, a.tolist()))
+    return any(map(math.isnan, a.ravel().tolist()))
 
 
 def all_finite(a: FloatArray) -> bool:
-    """Whether every element of the 1-D float array ``a`` is finite, as ``np.isfinite(a).all()``
+    """Whether every element of the float array ``a`` is finite, as ``np.isfinite(a).all()``
     says (see :func:`any_nan`)."""
-    return all(map(math.isfinite, a.tolist()))
+    return all(map(math.isfinite, a.ravel().tolist()))
 
 
 def wrap_angle(a: FloatArray | float) -> Any:
@@ -222,10 +222,12 @@ class Controller(ABC):
         tau = np.minimum(np.maximum(cmd.torque, -lim), lim)  # np.clip costs 4x more here
         self.cycles += 1
         raw = cmd.torque
-        # as floats: 0.25 µs against 1.8 for (tau != raw).any() (NaN unequal either way)
+        # as Python floats where the law gave float64 of tau's shape: 0.25 µs against 1.8 for
+        # np.any(tau != raw); a NaN is unequal in both (each tolist() makes its own float
+        # objects, and a list compares its items by ==, after identity)
         if (
             tau.tolist() != raw.tolist()
-            if isinstance(raw, np.ndarray) and raw.shape == tau.shape
+            if isinstance(raw, np.ndarray) and raw.shape == tau.shape and raw.dtype == np.float64
             else bool(np.any(tau != raw))
         ):
             self.saturated_cycles += 1

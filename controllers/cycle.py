@@ -132,7 +132,7 @@ class ControlCycle:
             assert q is not None
             est.reset(q)
             self.fd.reset(q)
-            self._first = (q, t)
+            self._first = (q.copy(), t)  # q itself goes on to the law (as the measured position)
             pos, vel = q.copy(), np.zeros(len(q))
         elif self._first is not None and q is not None:  # the second sample: the velocity
             q0, t_first = self._first

@@ -169,14 +169,16 @@ def start_child(
 
 
 def add_cpu_argument(p: argparse.ArgumentParser) -> None:
-    """``--cpu N``: the process runs on CPU N only (``hil run`` puts a lockstep run's emulator
-    and controller, which poll the bus, on two CPUs of their own)."""
+    """``--cpu N``: the process runs on CPU N only, its threads too (``hil run --pin auto``
+    puts a polling lockstep run's emulator and controller on two CPUs of their own, where it
+    may run on two or more)."""
     p.add_argument(
         "--cpu",
         type=int,
         metavar="N",
-        help="run on CPU N only (hil run gives a lockstep run's emulator and controller a CPU "
-        "each: they poll the bus, and one moving onto the other's CPU costs both)",
+        help="run on CPU N only, threads included (hil run gives a polling lockstep run's "
+        "emulator and controller a CPU each, where it has two or more: they poll the bus, and "
+        "one moving onto the other's CPU costs both)",
     )
 
 

@@ -440,7 +440,13 @@ def run(args: argparse.Namespace) -> int:
         phases = {}
         if variant.faults and not args.no_reference and not sup.signals:
             t_reference = time.monotonic()
-            _reference_run(plan, scenario, variant, plant, quiet=args.quiet, active=active)
+            # lockstep, polling: on the run's CPUs, or (a realtime or --poll-us 0 run) two now
+            ref_cpus = plan.cpus
+            if ref_cpus is None and args.pin == "auto":
+                ref_cpus = polling_cpus(cpus_before)
+            _reference_run(
+                plan, scenario, variant, plant, quiet=args.quiet, active=active, cpus=ref_cpus
+            )
             phases["reference_run"] = time.monotonic() - t_reference
         report = build_report(
             out,
@@ -488,13 +494,24 @@ def run_cpus(
     processes sleep: a sweep's points run side by side), in realtime, or on fewer than two
     CPUs. Two polling processes on one CPU, or one moving onto the other's, cost a lockstep
     gymnast run's loop 8 % (this 2-core VM, medians of 4 alternating runs)."""
-    from hil.processes.clock import cpu_times, least_busy_cpus
-
     if args.pin == "none" or args.mode != "lockstep" or args.poll_us <= 0:
         return None
+    return polling_cpus(before)
+
+
+def polling_cpus(before: dict[int, tuple[int, int]] | None) -> tuple[int, int] | None:
+    """Two CPUs for a lockstep run's polling emulator and controller: the least busy since
+    ``before`` of those this process may run on, but not those another run's polling processes
+    hold where two others are left (:func:`~hil.processes.clock.cpus_held`); None on fewer than
+    two CPUs or without ``/proc/stat``."""
+    from hil.processes.clock import cpu_times, cpus_held, least_busy_cpus
+
     if not hasattr(os, "sched_getaffinity"):
         return None
-    pair = least_busy_cpus(before, cpu_times(), set(os.sched_getaffinity(0)))
+    allowed = set(os.sched_getaffinity(0))
+    free = allowed - cpus_held()
+    after = cpu_times()
+    pair = least_busy_cpus(before, after, free if len(free) >= 2 else allowed)
     return None if pair is None else (pair[0], pair[1])
 
 
@@ -521,12 +538,14 @@ def _reference_run(
     *,
     quiet: bool,
     active: list[Any],
+    cpus: tuple[int, int] | None = None,
 ) -> None:
     """The fault-free lockstep run of the same scenario and variant, into
     ``RUN_DIR/reference_run`` (its own report.json, without plots and without recording): the
     report of the run sets its figures beside this one's (``reference``). Lockstep on the run's
     bus where the run was lockstep, else on a fresh default (virtual) bus: a realtime run's bus
-    may be a physical one, where lockstep has no place."""
+    may be a physical one, where lockstep has no place. It polls (the default ``--poll-us``):
+    its emulator and controller on ``cpus`` where given."""
     import dataclasses
 
     from hil.processes.supervisor import Supervisor
@@ -543,6 +562,7 @@ def _reference_run(
         bus=bus,
         out=out,
         poll_us=None,
+        cpus=cpus,
         faults=None,
         no_faults=True,
         recording_id=None,

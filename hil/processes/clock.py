@@ -24,6 +24,7 @@ __all__ = [
     "RealtimeSettings",
     "SimClock",
     "cpu_times",
+    "cpus_held",
     "idle_priority",
     "least_busy_cpus",
     "normal_priority",
@@ -219,6 +220,34 @@ def least_busy_cpus(
     if len(load) < n:
         return None
     return sorted(load, key=lambda cpu: (load[cpu], cpu))[:n]
+
+
+def cpus_held(proc: Path = Path("/proc")) -> set[int]:
+    """CPUs other lockstep runs hold: those of ``hil`` processes pinned to one CPU (a polling
+    emulator or controller, ``--cpu``; forked children keep ``hil run``'s command line), so that
+    a run starting beside them does not take the same two (the load of a CPU whose run is still
+    starting up does not show yet). Empty where ``proc`` cannot be read."""
+    held: set[int] = set()
+    try:
+        entries = list(proc.iterdir())
+    except OSError:
+        return held
+    for entry in entries:
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            argv = (entry / "cmdline").read_bytes().split(b"\0")
+            status = (entry / "status").read_text(encoding="ascii", errors="replace")
+        except OSError:  # gone meanwhile, or not ours to read
+            continue
+        if not any(a == b"hil" or a.endswith(b"/hil") for a in argv):
+            continue
+        for line in status.splitlines():
+            if line.startswith("Cpus_allowed_list:"):
+                value = line.split(":", 1)[1].strip()
+                if value.isdigit():
+                    held.add(int(value))
+    return held
 
 
 def pin_to_cpu(cpu: int) -> None:

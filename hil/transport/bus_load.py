@@ -1,7 +1,8 @@
 """Bus load per SYNC cycle from the frames actually exchanged, by the bus timing model.
 
-Used off the hot path: the emulator keeps each cycle's frames (identifier, data, 29-bit flag) and
-measures them at the end of a run; the report does the same from the frames log, where every
+The emulator counts each cycle's frames (identifier, data, 29-bit flag) as the cycle closes, and
+its lockstep wire model times every frame by :func:`wire_bits` (or its compiled twin,
+:mod:`hil.transport.wire_bits_jit`); the report does the same from the frames log, where every
 node's frames are. Frame lengths are cached by content: a bench's frames repeat.
 
 The transport knows no protocol: where a stream is split into SYNC cycles, the caller names the

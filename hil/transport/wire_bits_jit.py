@@ -3,10 +3,10 @@
 Why: the lockstep emulator times every frame of every cycle on the wire (its TPDOs after the
 SYNC, the master's RPDOs: :mod:`hil.processes.lockstep_wire`), on the cycle's critical path, and
 the TPDOs' data change each cycle, so a cache by content misses. In Python (integers and two
-tables) one 8-byte frame costs about 5 µs, some 35 µs of a gymnast cycle's 7 frames; compiled by
-numba the call costs about 0.5 µs, most of it the call itself. ``benchmarks/bench_wire_bits.py``
-prints the three side by side; the tests compare this one with ``wire_bits`` and with the bus
-timing model's ``frame_bits`` on frames of every shape.
+tables) one 8-byte frame costs about 3.5 µs, some 25 µs of a gymnast cycle's 7 frames; compiled
+by numba the call costs about 0.5 µs, most of it the call itself. ``benchmarks/bench_wire_bits.py``
+prints the three side by side; the tests compare this one with the bus timing model's
+``frame_bits`` on frames of every shape (as they compare ``wire_bits``).
 
 It walks the frame bit by bit as the bus timing model does (SOF to the CRC's last bit through the
 CRC-15 register and the stuffing rule; CRC delimiter, ACK, EOF and the interframe space after it,
@@ -24,7 +24,9 @@ from hil.transport.bus_timing import CRC15_POLYNOMIAL, INTERFRAME_SPACE_BITS
 
 __all__ = ["HAVE_NUMBA", "fast_wire_bits"]
 
-#: CRC delimiter, ACK slot and delimiter, EOF, and the interframe space: never stuffed
+#: CRC delimiter, ACK slot and delimiter, EOF, and the interframe space: never stuffed. numba
+#: freezes this and ``CRC15_POLYNOMIAL`` into its cached code, which it compiles again only when
+#: this file changes (both are the CAN standard's)
 _TAIL_BITS = 1 + 1 + 1 + 7 + INTERFRAME_SPACE_BITS
 
 try:  # numba is a dependency; should it be missing, the Python function serves

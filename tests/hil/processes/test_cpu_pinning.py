@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from hil.core.errors import ConfigError
-from hil.processes.clock import cpu_times, least_busy_cpus, pin_to_cpu
+from hil.processes.clock import cpu_times, cpus_held, least_busy_cpus, pin_to_cpu
 
 REPO = Path(__file__).resolve().parents[3]
 
@@ -72,3 +72,35 @@ def test_hil_emulate_names_a_bad_cpu() -> None:
     )
     assert out.returncode == 2
     assert f"--cpu {bad}: not one of the CPUs this process may run on" in out.stderr
+
+
+def _proc(root: Path, pid: int, argv: list[str], cpus: str) -> None:
+    d = root / str(pid)
+    d.mkdir()
+    (d / "cmdline").write_bytes(b"\0".join(a.encode() for a in argv) + b"\0")
+    (d / "status").write_text(f"Name:\tpython\nCpus_allowed_list:\t{cpus}\n", encoding="ascii")
+
+
+def test_cpus_other_runs_hold(tmp_path: Path) -> None:
+    """A hil process pinned to one CPU holds it (a forked child keeps `hil run`'s command
+    line; the console script too); a hil process on several CPUs, another program pinned to
+    one, and what cannot be read hold none."""
+    _proc(tmp_path, 101, ["/venv/bin/python", "-m", "hil", "run", "s.toml"], "3")
+    _proc(tmp_path, 102, ["/venv/bin/hil", "emulate", "--cpu", "5"], "5")
+    _proc(tmp_path, 103, ["/venv/bin/python", "-m", "hil", "record"], "0-1")
+    _proc(tmp_path, 104, ["/usr/bin/other", "hilly"], "2")
+    (tmp_path / "105").mkdir()  # gone meanwhile: no files
+    (tmp_path / "self").mkdir()
+    assert cpus_held(tmp_path) == {3, 5}
+    assert cpus_held(tmp_path / "missing") == set()
+
+
+def test_a_pinned_hil_process_on_this_machine_is_seen() -> None:
+    cpu = min(os.sched_getaffinity(0))
+    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)", "hil"])
+    try:
+        os.sched_setaffinity(proc.pid, {cpu})
+        assert cpu in cpus_held()
+    finally:
+        proc.kill()
+        proc.wait()
