@@ -363,8 +363,6 @@ class Emulator:
                 compute_s=variant.control.compute_us * 1e-6,
                 delay_of=None if self.faults is None else self.faults.delay_s,
                 retries_of=None if self.faults is None else self.faults.retries_of,
-                # compiled where numba runs for the plant already (its first use in a process
-                # costs some 0.3 s: more than a short run of a plant on the numpy path gains)
                 bits_of=self._bits_of,
             )
             if mode == "lockstep"
@@ -977,8 +975,9 @@ class Emulator:
 
 def _frame_bits(compiled: bool) -> Callable[[int, bytes, bool], int]:
     """The count of a frame's bits (the lockstep wire's timing, every cycle's bus load):
-    compiled (loaded now, not in the first cycle) where ``compiled``, else
-    :func:`~hil.transport.bus_load.wire_bits`."""
+    compiled (loaded now, not in the first cycle) where ``compiled``, i.e. where numba runs for
+    the plant already (its first use in a process costs some 0.3 s: more than a short run of a
+    plant on the numpy path gains), else :func:`~hil.transport.bus_load.wire_bits`."""
     if not compiled:
         return wire_bits
     from hil.transport.wire_bits_jit import fast_wire_bits

@@ -92,7 +92,7 @@ _STUFF_LEAD = tuple(tuple(_stuff_bits(_STUFF_START, v, k) for v in range(1 << k)
 _CRC15_TABLE = _crc15_table()
 _STUFF_TABLE = _stuff_table()
 #: CRC delimiter, ACK slot and delimiter, EOF, and the interframe space: never stuffed
-_CLASSIC_TAIL_BITS = 1 + 1 + 1 + 7 + INTERFRAME_SPACE_BITS
+CLASSIC_TAIL_BITS = 1 + 1 + 1 + 7 + INTERFRAME_SPACE_BITS
 
 
 @lru_cache(maxsize=65536)
@@ -130,7 +130,7 @@ def wire_bits(arbitration_id: int, data: bytes, extended: bool) -> int:
         entry = stuff_table[state << 8 | byte]
         state = entry & 15
         stuffed += entry >> 4
-    return n + 15 + stuffed + _CLASSIC_TAIL_BITS
+    return n + 15 + stuffed + CLASSIC_TAIL_BITS
 
 
 def cycle_load(frames: int, bits: int, *, bitrate: float, period: float) -> CycleLoad:

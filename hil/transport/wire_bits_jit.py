@@ -19,15 +19,14 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from hil.transport.bus_load import wire_bits
-from hil.transport.bus_timing import CRC15_POLYNOMIAL, INTERFRAME_SPACE_BITS
+from hil.transport.bus_load import CLASSIC_TAIL_BITS, wire_bits
+from hil.transport.bus_timing import CRC15_POLYNOMIAL
 
 __all__ = ["HAVE_NUMBA", "fast_wire_bits"]
 
-#: CRC delimiter, ACK slot and delimiter, EOF, and the interframe space: never stuffed. numba
-#: freezes this and ``CRC15_POLYNOMIAL`` into its cached code, which it compiles again only when
-#: this file changes (both are the CAN standard's)
-_TAIL_BITS = 1 + 1 + 1 + 7 + INTERFRAME_SPACE_BITS
+#: numba freezes ``CLASSIC_TAIL_BITS`` (never stuffed: CRC delimiter, ACK, EOF, interframe
+#: space) and ``CRC15_POLYNOMIAL`` into its cached code, which it compiles again only when this
+#: file changes (both are the CAN standard's)
 
 try:  # numba is a dependency; should it be missing, the Python function serves
     from numba import njit
@@ -87,7 +86,7 @@ def _bits(arbitration_id: int, data: bytes, extended: bool) -> int:  # pragma: n
         if run == 5:
             stuffed += 1
             last, run = 1 - bit, 1
-    return n + 15 + stuffed + _TAIL_BITS
+    return n + 15 + stuffed + CLASSIC_TAIL_BITS
 
 
 fast_wire_bits: Callable[[int, bytes, bool], int] = (
