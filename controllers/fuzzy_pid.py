@@ -311,49 +311,63 @@ class FuzzyPIDController(Controller):
             ]
             self.pids = [PID(**ziegler_nichols(ug)) for ug in self.zn]
         self.output_unit = output_unit
-        self._e_prev = np.full(len(self.joints), np.nan)
-        self._u = np.zeros(len(self.joints))
-        self._in_pid = np.zeros(len(self.joints), dtype=bool)
-        self._offset = np.zeros(len(self.joints))
+        # the law's state per controlled joint, as Python floats: a step works on one scalar
+        # at a time, where numpy's scalars and its where() on arrays of one cost several
+        # times more (the motor step's control cycle: 97 -> 42-50 us a step, medians, same results)
+        self._controlled = [plant.index(j) for j in names]  # self.joints, as a list
+        n = len(self._controlled)
+        self._e_prev: list[float] = [math.nan] * n
+        self._u: list[float] = [0.0] * n
+        self._in_pid: list[bool] = [False] * n
+        self._offset: list[float] = [0.0] * n
+        self._scale: list[float] = self.scale.tolist()
+        self._difference: list[bool] = self._ec_difference.tolist()
+        self._signal_names = [(f"e_{k}", f"pid_mode_{k}") for k in range(n)]
 
     def reset(self, states: JointStates) -> None:
-        self._e_prev[:] = np.nan
-        self._u[:] = 0.0
-        self._in_pid[:] = False
-        self._offset[:] = 0.0
+        n = len(self._controlled)
+        self._e_prev = [math.nan] * n
+        self._u = [0.0] * n
+        self._in_pid = [False] * n
+        self._offset = [0.0] * n
         for p in self.pids:
             p.reset()
 
     def _compute(self, states: JointStates, dt: float) -> Commands:
-        r = self.reference(states.t)
-        y = states.position[self.joints]
-        e = y - r
-        first = np.isnan(self._e_prev)
-        de = np.where(first, 0.0, e - self._e_prev)
-        self._e_prev = e
-        ec = np.where(self._ec_difference, de, de / dt)
+        r = self.reference(states.t).tolist()
+        position = states.position.tolist()
+        mode, e_prev, u, in_pid, offset = (
+            self.mode,
+            self._e_prev,
+            self._u,
+            self._in_pid,
+            self._offset,
+        )
         tau = np.zeros(self.plant.n_act)
-        for k, slot in enumerate(self.slots):
+        signals: dict[str, float] = {}
+        for k, (j, slot) in enumerate(zip(self._controlled, self.slots, strict=True)):
+            e = position[j] - r[k]
+            de = 0.0 if math.isnan(e_prev[k]) else e - e_prev[k]
+            e_prev[k] = e
             fz = self.fuzzy_params[k]
-            use_pid = self.mode == "pid" or (self.mode == "fuzzy_pid" and abs(e[k]) <= fz.e0)
-            pid = self.pids[k]
+            use_pid = mode == "pid" or (mode == "fuzzy_pid" and abs(e) <= fz.e0)
             if use_pid:
-                edot = de[k] / dt
-                if not self._in_pid[k] and self.mode == "fuzzy_pid":
+                pid = self.pids[k]
+                edot = de / dt
+                if not in_pid[k] and mode == "fuzzy_pid":
                     if fz.transfer == "integrator":
-                        pid.preload(self._u[k], e[k], edot)
+                        pid.preload(u[k], e, edot)
                     elif fz.transfer == "decay":
-                        self._offset[k] = self._u[k] - pid.output(e[k], edot)
-                self._offset[k] *= math.exp(-dt / fz.transfer_tau)
-                self._u[k] = pid.update(e[k], edot, dt) + self._offset[k]
+                        offset[k] = u[k] - pid.output(e, edot)
+                offset[k] *= math.exp(-dt / fz.transfer_tau)
+                u[k] = pid.update(e, edot, dt) + offset[k]
             else:
-                v = fz.fuzzy_u(float(e[k]), float(ec[k]))
-                self._u[k] = (
-                    self._u[k] + v * dt / fz.increment_period if fz.output == "increment" else v
-                )
-                self._offset[k] = 0.0
-            self._in_pid[k] = use_pid
-            tau[slot] = self._u[k] * self.scale[k]
-        signals = {f"e_{k}": float(e[k]) for k in range(len(e))}
-        signals.update({f"pid_mode_{k}": float(self._in_pid[k]) for k in range(len(e))})
+                v = fz.fuzzy_u(e, de if self._difference[k] else de / dt)
+                u[k] = u[k] + v * dt / fz.increment_period if fz.output == "increment" else v
+                offset[k] = 0.0
+            in_pid[k] = use_pid
+            tau[slot] = u[k] * self._scale[k]
+            e_name, mode_name = self._signal_names[k]
+            signals[e_name] = e
+            signals[mode_name] = float(use_pid)
         return Commands(tau, signals)
