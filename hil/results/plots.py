@@ -39,7 +39,7 @@ import numpy as np
 from matplotlib import colormaps
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
-from matplotlib.ticker import NullLocator
+from matplotlib.ticker import FuncFormatter, NullLocator
 
 from hil.core.config import Variant
 from hil.results.drawing import drawing, tip
@@ -461,6 +461,11 @@ def _per_joint(
     _save(fig, path, title)
 
 
+def _count_label(y: float, _pos: int | None = None) -> str:
+    """A tick label of a count axis: "1", "10", "1000" ("0.1" below one)."""
+    return f"{y:.0f}" if y >= 1 else f"{y:g}"
+
+
 def timing_plot(
     path: Path,
     title: str,
@@ -528,6 +533,9 @@ def timing_plot(
                 ax.axvline(period_s * 1e6, color=_LIMIT, lw=1.5, label="deadline (one period)")
             ax.set_yscale("log")
             ax.yaxis.set_minor_locator(NullLocator())  # minor log ticks: half the drawing time
+            # counts as plain numbers (1, 10, 100): the log axis's default labels are mathtext
+            # (10^k), whose parser costs 0.1-0.25 s to set up in the process drawing this plot
+            ax.yaxis.set_major_formatter(FuncFormatter(_count_label))
         ax.set_xlabel(label)
         ax.set_ylabel("cycles")
         ax.grid(alpha=0.3)
