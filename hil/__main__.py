@@ -1,5 +1,3 @@
-import sys
+from hil.cli import console
 
-from hil.cli import main
-
-sys.exit(main())
+console()

@@ -12,10 +12,11 @@ import importlib
 import signal
 import sys
 from collections.abc import Sequence
+from typing import NoReturn
 
 from hil.core.errors import HilError
 
-__all__ = ["COMMANDS", "main"]
+__all__ = ["COMMANDS", "console", "main"]
 
 #: sub-command name -> (module under hil.commands, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -49,6 +50,29 @@ def _build_parser(argv: Sequence[str]) -> argparse.ArgumentParser:
         mod = importlib.import_module(f"hil.commands.{module}")
         mod.register(sub, name, help_text)
     return parser
+
+
+def console() -> NoReturn:
+    """The ``hil`` command (its console script, ``python -m hil``): :func:`main`, then the
+    process ends as soon as the command is done (:func:`hil.processes.supervisor.exit_now`:
+    exit functions, streams flushed, no interpreter teardown, which a ``hil run`` waited for
+    0.2-0.37 s after its last output). Where the command left threads running, or raised
+    anything but ``SystemExit``, the interpreter ends as usual (threads waited for, the
+    traceback and exit status Python gives)."""
+    import threading
+
+    from hil.processes.supervisor import exit_now
+
+    try:
+        code: int | str | None = main()
+    except SystemExit as exc:
+        code = exc.code
+    if threading.active_count() > 1:  # a thread still running is waited for, as Python does
+        sys.exit(code)
+    if isinstance(code, str):  # sys.exit("message"): the message, status 1
+        sys.stderr.write(code + "\n")
+        code = 1
+    exit_now(0 if code is None else int(code))
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -38,7 +38,7 @@ import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, NoReturn
 
 from hil.core.errors import HilError
 
@@ -51,6 +51,7 @@ __all__ = [
     "ControllerStalls",
     "Supervisor",
     "arm_orphan_exit",
+    "exit_now",
     "join_supervisor",
     "may_fork",
     "realtime_lock",
@@ -256,12 +257,22 @@ def _forked_child(
         traceback.print_exc()
         code = 1
     finally:
-        try:
-            atexit._run_exitfuncs()
-            for stream in (sys.stdout, sys.stderr):
-                stream.flush()
-        finally:
-            os._exit(code)
+        exit_now(code)
+
+
+def exit_now(code: int) -> NoReturn:
+    """End this process with ``code`` without the interpreter's teardown: the exit functions
+    run (``atexit``: logging's shutdown flushes its files), the standard streams are flushed,
+    then ``os._exit``. What the teardown would add is the clearing of every module and object
+    a command loaded (a ``hil run``: 0.2-0.37 s after its last output, rerun, matplotlib,
+    scipy and numpy loaded); a file still open would lose its buffer, so a command's files are
+    closed by then (``with``, or the writer's ``close``/``stop``)."""
+    try:
+        atexit._run_exitfuncs()
+        for stream in (sys.stdout, sys.stderr):
+            stream.flush()
+    finally:
+        os._exit(code)
 
 
 @dataclass

@@ -1,0 +1,90 @@
+"""The ``hil`` command's end (:func:`hil.cli.console`): once the command is done the process
+ends without the interpreter's teardown, and loses nothing for it: its exit status, its buffered
+output, its exit functions, a thread it left running."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[3]
+
+
+def _console(script: str, *argv: str) -> subprocess.CompletedProcess[str]:
+    """``script`` (Python, run first), then ``hil ARGV`` by :func:`hil.cli.console`, in a new
+    interpreter; stdout and stderr are pipes (buffered, not a terminal)."""
+    code = textwrap.dedent(script) + "\nimport sys\nsys.argv = ['hil', *sys.argv[1:]]\n"
+    code += "from hil.cli import console\nconsole()\n"
+    return subprocess.run(
+        [sys.executable, "-c", code, *argv],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=REPO,
+    )
+
+
+def test_the_exit_status_is_the_commands() -> None:
+    ok = _console("", "check", "scenarios/motor_step.toml")
+    assert ok.returncode == 0, ok.stderr
+    assert "motor_step" in ok.stdout  # what it printed, through a pipe, is all there
+    usage = _console("", "no-such-command")
+    assert usage.returncode == 2  # argparse's SystemExit(2)
+    assert "invalid choice" in usage.stderr
+    helped = _console("", "--help")
+    assert helped.returncode == 0
+    assert "COMMAND" in helped.stdout
+
+
+def test_a_bad_file_is_status_1_with_its_message(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[plant\n")
+    out = _console("", "check", str(bad))
+    assert out.returncode == 1
+    assert str(bad) in out.stdout + out.stderr
+
+
+def test_exit_functions_run_and_output_is_flushed(tmp_path: Path) -> None:
+    mark = tmp_path / "atexit"
+    out = _console(
+        f"""
+        import atexit, sys
+        sys.stdout.write("written before, still buffered")
+        atexit.register(lambda: open({str(mark)!r}, "w").write("ran"))
+        """,
+        "--help",
+    )
+    assert out.returncode == 0
+    assert out.stdout.startswith("written before, still buffered")
+    assert mark.read_text() == "ran"
+
+
+def test_a_thread_left_running_is_waited_for(tmp_path: Path) -> None:
+    mark = tmp_path / "thread"
+    out = _console(
+        f"""
+        import threading, time
+        def late():
+            time.sleep(0.5)
+            open({str(mark)!r}, "w").write("done")
+        threading.Thread(target=late).start()
+        """,
+        "--help",
+    )
+    assert out.returncode == 0
+    assert mark.read_text() == "done"
+
+
+def test_an_exception_ends_as_python_ends_it() -> None:
+    out = _console(
+        """
+        import hil.cli
+        def broken(argv=None):
+            raise RuntimeError("broken on purpose")
+        hil.cli.main = broken
+        """,
+    )
+    assert out.returncode == 1
+    assert "RuntimeError: broken on purpose" in out.stderr
