@@ -107,6 +107,13 @@ def _is_number(v: object) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
+def _rate(change: float, dt: float) -> float:
+    """``change / dt`` (per s): Python's division, and numpy's where ``dt`` is 0 (inf or NaN, with
+    numpy's warning, as the law gave when it computed on arrays: a clock that did not move must
+    not raise in the loop)."""
+    return change / dt if dt else float(np.float64(change) / dt)
+
+
 def _to_axis(x: float, lo: float, hi: float) -> float:
     return (2.0 * x - (lo + hi)) / (hi - lo) * 3.0
 
@@ -322,7 +329,8 @@ class FuzzyPIDController(Controller):
         self._offset: list[float] = [0.0] * n
         self._scale: list[float] = self.scale.tolist()
         self._difference: list[bool] = self._ec_difference.tolist()
-        self._signal_names = [(f"e_{k}", f"pid_mode_{k}") for k in range(n)]
+        self._error_names = [f"e_{k}" for k in range(n)]
+        self._mode_names = [f"pid_mode_{k}" for k in range(n)]
 
     def reset(self, states: JointStates) -> None:
         n = len(self._controlled)
@@ -344,7 +352,7 @@ class FuzzyPIDController(Controller):
             self._offset,
         )
         tau = np.zeros(self.plant.n_act)
-        signals: dict[str, float] = {}
+        errors: list[float] = []
         for k, (j, slot) in enumerate(zip(self._controlled, self.slots, strict=True)):
             e = position[j] - r[k]
             de = 0.0 if math.isnan(e_prev[k]) else e - e_prev[k]
@@ -353,7 +361,7 @@ class FuzzyPIDController(Controller):
             use_pid = mode == "pid" or (mode == "fuzzy_pid" and abs(e) <= fz.e0)
             if use_pid:
                 pid = self.pids[k]
-                edot = de / dt
+                edot = _rate(de, dt)
                 if not in_pid[k] and mode == "fuzzy_pid":
                     if fz.transfer == "integrator":
                         pid.preload(u[k], e, edot)
@@ -362,12 +370,12 @@ class FuzzyPIDController(Controller):
                 offset[k] *= math.exp(-dt / fz.transfer_tau)
                 u[k] = pid.update(e, edot, dt) + offset[k]
             else:
-                v = fz.fuzzy_u(e, de if self._difference[k] else de / dt)
+                v = fz.fuzzy_u(e, de if self._difference[k] else _rate(de, dt))
                 u[k] = u[k] + v * dt / fz.increment_period if fz.output == "increment" else v
                 offset[k] = 0.0
             in_pid[k] = use_pid
             tau[slot] = u[k] * self._scale[k]
-            e_name, mode_name = self._signal_names[k]
-            signals[e_name] = e
-            signals[mode_name] = float(use_pid)
+            errors.append(e)
+        signals = dict(zip(self._error_names, errors, strict=True))
+        signals.update(zip(self._mode_names, map(float, in_pid), strict=True))
         return Commands(tau, signals)

@@ -69,10 +69,12 @@ def console() -> NoReturn:
         code = exc.code
     if threading.active_count() > 1:  # a thread still running is waited for, as Python does
         sys.exit(code)
-    if isinstance(code, str):  # sys.exit("message"): the message, status 1
-        sys.stderr.write(code + "\n")
-        code = 1
-    exit_now(0 if code is None else int(code))
+    if code is None:
+        exit_now(0)
+    if isinstance(code, int):  # a bool too, as Python takes it
+        exit_now(int(code))
+    sys.stderr.write(f"{code}\n")  # sys.exit("message"), or any other object: said, status 1
+    exit_now(1)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -269,10 +269,26 @@ def exit_now(code: int) -> NoReturn:
     closed by then (``with``, or the writer's ``close``/``stop``)."""
     try:
         atexit._run_exitfuncs()
-        for stream in (sys.stdout, sys.stderr):
-            stream.flush()
+        code = _flush_standard_streams(code)
     finally:
         os._exit(code)
+
+
+def _flush_standard_streams(code: int) -> int:
+    """Flush stdout, then stderr, as Python does as it exits: a stream closed is left alone; one
+    that cannot be written (a full disk, a closed pipe) is said on stderr where it can be, and
+    the exit status is then 120, Python's. Returns the exit status."""
+    for stream in (sys.stdout, sys.stderr):
+        if stream is None or stream.closed:
+            continue
+        try:
+            stream.flush()
+        except OSError as err:
+            code = 120
+            if stream is not sys.stderr and sys.stderr is not None:
+                with contextlib.suppress(OSError, ValueError):
+                    sys.stderr.write(f"the standard output could not be written: {err}\n")
+    return code
 
 
 @dataclass

@@ -534,7 +534,7 @@ def timing_plot(
             ax.set_yscale("log")
             ax.yaxis.set_minor_locator(NullLocator())  # minor log ticks: half the drawing time
             # counts as plain numbers (1, 10, 100): the log axis's default labels are mathtext
-            # (10^k), whose parser costs 0.1-0.25 s to set up in the process drawing this plot
+            # (10^k), whose parser costs 0.05-0.1 s to set up in the process drawing this plot
             ax.yaxis.set_major_formatter(FuncFormatter(_count_label))
         ax.set_xlabel(label)
         ax.set_ylabel("cycles")

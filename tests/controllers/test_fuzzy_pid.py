@@ -116,3 +116,20 @@ def test_ultimate_gain_matches_routh_hurwitz() -> None:
 def test_bad_parameters_name_the_culprit(fuzzy: dict[str, object], match: str) -> None:
     with pytest.raises(ConfigError, match=match):
         FuzzyPIDController(_info(), fuzzy=fuzzy)
+
+
+@pytest.mark.parametrize(("mode", "y"), [("fuzzy", 0.0), ("pid", 0.9)])
+def test_a_clock_that_did_not_move_does_not_raise(mode: str, y: float) -> None:
+    """A measured period of 0 between two samples: the error's rate is infinite (numpy's
+    division, as the law gave on arrays), not a ZeroDivisionError in the loop; the command
+    that comes of it is for the caller's checks (a fuzzy one saturates, a PID one is not
+    finite)."""
+    c = FuzzyPIDController(_info(), mode=mode, reference={"kind": "step", "value": 1.0})
+    c.reset(_states(0, y))
+    c.step(_states(0.0, y), 1e-3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cmd = c.step(_states(1e-3, y + 0.01), 0.0)
+    if mode == "fuzzy":
+        assert np.isfinite(cmd.torque).all()
+    else:
+        assert not np.isfinite(c._u[0])  # the PID's derivative term

@@ -88,3 +88,58 @@ def test_an_exception_ends_as_python_ends_it() -> None:
     )
     assert out.returncode == 1
     assert "RuntimeError: broken on purpose" in out.stderr
+
+
+def test_the_interpreter_is_not_torn_down() -> None:
+    """What it saves: an object of the command's modules is not finalized (a plain exit of the
+    same script finalizes it: the probe works)."""
+    probe = """
+        import os, sys
+        class Probe:
+            def __del__(self):
+                os.write(2, b"torn down")
+        kept = Probe()
+        """
+    plain = subprocess.run(
+        [sys.executable, "-c", textwrap.dedent(probe) + "sys.exit(0)\n"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert "torn down" in plain.stderr
+    out = _console(probe, "--help")
+    assert out.returncode == 0
+    assert "torn down" not in out.stderr
+
+
+def test_exit_codes_of_systemexit_as_python_gives_them() -> None:
+    for raised, status, said in (("None", 0, ""), ("'no drives found'", 1, "no drives found")):
+        out = _console(
+            f"""
+            import hil.cli
+            def ends(argv=None):
+                raise SystemExit({raised})
+            hil.cli.main = ends
+            """
+        )
+        assert out.returncode == status, raised
+        assert said in out.stderr
+
+
+def test_output_that_cannot_be_written_is_said_with_status_120() -> None:
+    """A full disk under stdout, found at the last flush: said on stderr, status 120 (what
+    Python's own exit gives), not the command's 0."""
+    out = _console(
+        """
+        import errno, io, sys
+        class FullDisk(io.StringIO):
+            def flush(self):
+                if self.getvalue():
+                    raise OSError(errno.ENOSPC, "No space left on device")
+        sys.stdout = FullDisk()
+        """,
+        "--help",
+    )
+    assert out.returncode == 120
+    assert "the standard output could not be written" in out.stderr
+    assert "No space left on device" in out.stderr
