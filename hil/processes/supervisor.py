@@ -277,14 +277,15 @@ def exit_now(code: int) -> NoReturn:
 def _flush_standard_streams(code: int) -> int:
     """Flush stdout, then stderr, as Python does as it exits: a stream closed is left alone; one
     that cannot be written (a full disk, a closed pipe) is said on stderr where it can be, and
-    the exit status is then 120, Python's. Returns the exit status."""
+    a command that succeeded then exits 120, Python's status for it (one that failed keeps its
+    own status, which says more). Returns the exit status."""
     for stream in (sys.stdout, sys.stderr):
         if stream is None or stream.closed:
             continue
         try:
             stream.flush()
         except OSError as err:
-            code = 120
+            code = code or 120
             if stream is not sys.stderr and sys.stderr is not None:
                 with contextlib.suppress(OSError, ValueError):
                     sys.stderr.write(f"the standard output could not be written: {err}\n")
