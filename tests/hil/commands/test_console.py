@@ -126,38 +126,36 @@ def test_exit_codes_of_systemexit_as_python_gives_them() -> None:
         assert said in out.stderr
 
 
+#: a stdout on a full disk: what it is given fails at the flush (ENOSPC)
+FULL_DISK_STDOUT = """
+import errno, io, sys
+class FullDisk(io.StringIO):
+    def flush(self):
+        if self.getvalue():
+            raise OSError(errno.ENOSPC, "No space left on device")
+sys.stdout = FullDisk()
+"""
+
+
 def test_output_that_cannot_be_written_is_said_with_status_120() -> None:
     """A full disk under stdout, found at the last flush: said on stderr, status 120 (what
     Python's own exit gives) for a command that succeeded, not its 0."""
-    out = _console(
-        """
-        import errno, io, sys
-        class FullDisk(io.StringIO):
-            def flush(self):
-                if self.getvalue():
-                    raise OSError(errno.ENOSPC, "No space left on device")
-        sys.stdout = FullDisk()
-        """,
-        "--help",
-    )
+    out = _console(FULL_DISK_STDOUT, "--help")
     assert out.returncode == 120
     assert "the standard output could not be written" in out.stderr
     assert "No space left on device" in out.stderr
     # a command that failed keeps its own status (it says more than the output's)
     failed = _console(
-        """
-        import errno, io, sys
-        import hil.cli
-        class FullDisk(io.StringIO):
-            def flush(self):
-                if self.getvalue():
-                    raise OSError(errno.ENOSPC, "No space left on device")
-        sys.stdout = FullDisk()
-        def fails(argv=None):
-            print("some output")
-            return 3
-        hil.cli.main = fails
-        """
+        FULL_DISK_STDOUT
+        + textwrap.dedent(
+            """
+            import hil.cli
+            def fails(argv=None):
+                print("some output")
+                return 3
+            hil.cli.main = fails
+            """
+        )
     )
     assert failed.returncode == 3
     assert "the standard output could not be written" in failed.stderr
