@@ -107,6 +107,8 @@ class RealtimeSettings:
     priority: int | None = None
     cpu_affinity: list[int] | None = None
     gc_disabled: bool = False
+    #: the objects alive as the loop began are out of the collector's sight (``gc.freeze``)
+    gc_frozen: bool = False
     notes: list[str] = field(default_factory=list)
 
     def as_dict(self) -> dict[str, object]:
@@ -115,6 +117,7 @@ class RealtimeSettings:
             "priority": self.priority,
             "cpu_affinity": self.cpu_affinity,
             "gc_disabled": self.gc_disabled,
+            "gc_frozen": self.gc_frozen,
             "notes": list(self.notes),
         }
 
@@ -141,14 +144,28 @@ def realtime_settings(
     gc.collect()
     gc.freeze()
     gc.disable()
-    got.gc_disabled = True
+    got.gc_disabled = got.gc_frozen = True
     return got
+
+
+def freeze_collector() -> RealtimeSettings:
+    """Before a lockstep loop: move every object alive (the imports, numba's and scipy's modules,
+    the models) out of the cyclic collector's sight (``gc.freeze``; without a collection first,
+    which costs start-up 50-90 ms: start-up's garbage, if any, stays for the process's life). The
+    collector stays on for what the loop itself makes, and a full collection in the loop scans
+    only that: without it one took ~100 ms of the emulator's loop, a run's longest stall (the
+    controller waits for the TPDOs meanwhile; benchmarks/bench_run.py, section 0, shows the loop
+    factor). Realtime freezes and disables it (:func:`realtime_settings`);
+    :func:`restore_settings` undoes either."""
+    gc.freeze()
+    return RealtimeSettings(gc_frozen=True)
 
 
 def restore_settings(got: RealtimeSettings) -> None:
     """Undo :func:`realtime_settings` where it matters for the rest of the process."""
     if got.gc_disabled:
         gc.enable()
+    if got.gc_frozen:
         gc.unfreeze()
     if got.sched_fifo and hasattr(os, "sched_setscheduler"):
         with contextlib.suppress(OSError):

@@ -103,6 +103,7 @@ from hil.processes.bus_plan import BusPlan, NodeIds
 from hil.processes.clock import (
     FixedRateClock,
     RealtimeSettings,
+    freeze_collector,
     process_settings,
     realtime_settings,
     restore_settings,
@@ -518,8 +519,7 @@ class ControllerProcess:
                     self._files.close()
                 finally:
                     self._write_events(now=True)
-                    if self.settings.gc_disabled:
-                        restore_settings(self.settings)
+                    restore_settings(self.settings)
 
     def _loop(self, controller: Controller, stop: threading.Event) -> None:
         """The cyclic loop: :meth:`_read`, :meth:`_update`, :meth:`_write`, :meth:`_record`."""
@@ -602,6 +602,8 @@ class ControllerProcess:
         if realtime:
             self.settings = realtime_settings()
             self.baseline_lateness_us = self._baseline(self.cycles, stop)
+        else:
+            self.settings = freeze_collector()
         clock = FixedRateClock(self.period)
         hb_every = self.plan.heartbeat_every
         s = _LoopState(

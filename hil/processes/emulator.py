@@ -96,7 +96,13 @@ from hil.core.config import BusConfig, Variant
 from hil.core.errors import ConfigError, SingularityError
 from hil.core.faults import LOCKSTEP_ONLY_KINDS
 from hil.processes.bus_plan import NodeIds
-from hil.processes.clock import RealtimeSettings, SimClock, realtime_settings, restore_settings
+from hil.processes.clock import (
+    RealtimeSettings,
+    SimClock,
+    freeze_collector,
+    realtime_settings,
+    restore_settings,
+)
 from hil.processes.drive_data import ENCODER_RANGE_REVS, drive_parameters, encoder_parameters
 from hil.processes.faults import FaultInjector, frame_class
 from hil.processes.lockstep_wire import LockstepWire
@@ -913,6 +919,8 @@ class Emulator:
             node.tick(self.now())  # boot-up messages
         if self.mode == "realtime":  # a real drive answers a SYNC within microseconds
             self.settings = realtime_settings(priority=49)
+        else:
+            self.settings = freeze_collector()
         try:
             if on_ready is not None:
                 on_ready()
@@ -935,7 +943,7 @@ class Emulator:
                     if now - last_tick >= TICK_S:
                         self._realtime_tick(now)
                         last_tick = now
-        finally:  # undo what realtime_settings changed (SCHED_FIFO, a frozen collector)
+        finally:  # undo realtime_settings or freeze_collector (SCHED_FIFO, the collector)
             restore_settings(self.settings)
 
     # -- results --------------------------------------------------------------------------------

@@ -130,6 +130,16 @@ def test_lockstep_runs_the_emulator_and_the_controller_on_a_cpu_each(motor_locks
     assert procs["supervisor"]["affinity"] == allowed
 
 
+def test_the_lockstep_controller_loops_with_its_start_up_frozen(motor_lockstep: Any) -> None:
+    """The collector stays on in lockstep, with the objects of start-up out of its sight (a full
+    collection of them held a loop for ~100 ms); realtime disables it (the test above)."""
+    _, report, _ = motor_lockstep
+    settings = report["realtime_settings"]
+    assert settings["gc_frozen"] is True
+    assert settings["gc_disabled"] is False
+    assert settings["sched_fifo"] is False
+
+
 def test_lockstep_frames_every_cycle(motor_lockstep: Any) -> None:
     """One SYNC per control cycle, and every node's TPDO in every cycle, in the frames log."""
     _, report, out = motor_lockstep
