@@ -543,9 +543,12 @@ class CanopenNode:
         if not sync_accepted(data):
             self._errors.raise_error("com:sync_length", ERR_SYNC_LENGTH)
             return
-        self._errors.clear_error("com:sync_length")
+        errors = self._errors
+        if errors.active:  # a node without an active error has none to clear (the usual SYNC)
+            errors.clear_error("com:sync_length")
         self._sync_last = _micros(now)
-        self._errors.clear_error("com:sync")
+        if errors.active:
+            errors.clear_error("com:sync")
         operational = self._nmt is NmtState.OPERATIONAL
         if operational:
             values = self._values
@@ -571,20 +574,22 @@ class CanopenNode:
         if self._nmt is not NmtState.OPERATIONAL:
             self.ignored["RPDO outside OPERATIONAL"] += 1
             return
-        short, long = ch.error_short, ch.error_long
+        errors = self._errors
         size = ch.codec.size
         if len(data) < size:
-            self._errors.raise_error(short, ERR_RPDO_LENGTH)
+            errors.raise_error(ch.error_short, ERR_RPDO_LENGTH)
             return
-        self._errors.clear_error(short)
+        if errors.active:  # a node without an active error has none to clear (the usual RPDO)
+            errors.clear_error(ch.error_short)
         if len(data) > size:
-            self._errors.raise_error(long, ERR_RPDO_LENGTH_EXCEEDED)
-        else:
-            self._errors.clear_error(long)
+            errors.raise_error(ch.error_long, ERR_RPDO_LENGTH_EXCEEDED)
+        elif errors.active:
+            errors.clear_error(ch.error_long)
         values = ch.codec.decode(data)
         if ch.event_timer_ms:
             ch.last_rx = _micros(now)
-            self._errors.clear_error(ch.error_timeout)
+            if errors.active:
+                errors.clear_error(ch.error_timeout)
         if ch.synchronous:
             ch.pending = values
         else:
