@@ -320,6 +320,9 @@ class Emulator:
         #: why the mechanism jammed (its model reached a singularity), None while it moves
         self.jammed: str | None = None
         self._pre: tuple[Any, ...] | None = None
+        #: lockstep: what each drive samples at the coming SYNC, computed with the period
+        #: (:meth:`_precompute`): (the state, jammed, each drive's power stage, its Actuals)
+        self._pre_actuals: tuple[Any, bool, list[bool], list[Actuals]] | None = None
         self._burst: list[can.Message] | None = None
         self._tau_of: FloatArray | None = None  # the state self._tau was computed for
         self._tau = np.zeros(len(self.plant.drives))
@@ -471,16 +474,35 @@ class Emulator:
 
     # -- the plant, as the nodes see it ---------------------------------------------------------
     def _sample_drive(self, k: int) -> Actuals:
+        pre = self._pre_actuals
+        if (
+            pre is not None
+            and pre[0] is self.x
+            and self.released
+            and pre[1] == bool(self.jammed)
+            and pre[2][k] == self.drives[k].command.enabled
+        ):  # lockstep: sampled with the period, off the SYNC's critical path (same numbers)
+            return pre[3][k]
+        if not self.released:
+            return self._actuals(k, self._state_list(), None, False, bool(self.jammed))
+        on = self.drives[k].command.enabled
+        tau = self._joint_torque_list() if on else None
+        return self._actuals(k, self._state_list(), tau, True, bool(self.jammed))
+
+    def _actuals(
+        self, k: int, x: list[float], tau_list: list[float] | None, released: bool, jammed: bool
+    ) -> Actuals:
+        """Drive ``k``'s actuals at the state ``x`` (Python floats) with the joint torques
+        ``tau_list`` (None: its power stage is off, no current), before the release (held by
+        the fixture) or after it."""
         j, jd, gear, rad, motor_kt, rated_current, gear_rated = self._sampling[k]
-        x = self._state_list()
         q = x[j]
-        if not self.released:  # held by the fixture: at rest (the initial velocity is t = 0's)
+        if not released:  # held by the fixture: at rest (the initial velocity is t = 0's)
             qd = tau = 0.0
         else:
             qd = x[jd]
             # a power stage that is off passes no current, even before the physics steps again
-            on = self.drives[k].command.enabled
-            tau = self._joint_torque_list()[k] if on else 0.0
+            tau = tau_list[k] if tau_list is not None else 0.0
         motor_q, motor_qd = gear * (q - self._zero[k]), gear * qd
         current = tau / (gear * motor_kt) if motor_kt else 0.0
         return Actuals(
@@ -488,7 +510,7 @@ class Emulator:
             velocity_inc_s=round(motor_qd / rad),
             torque_permille=_clip16(round(tau / gear_rated * 1000)),
             current_permille=_clip16(round(current / rated_current * 1000)),
-            fault_code=ERR_MECHANISM_JAMMED if self.jammed else 0,
+            fault_code=ERR_MECHANISM_JAMMED if jammed else 0,
         )
 
     def _state_list(self) -> list[float]:
@@ -636,7 +658,20 @@ class Emulator:
         x, u, jam = self._advance(self.x, loops, t_next - self._t_phys, external)
         # and what the nodes sample of that state (:meth:`_state_list`, :meth:`_joint_torques`)
         tau = self.plant.joint_torque(x, u)
-        self._pre = (commands, t_next, x, u, loops, jam, (x.tolist(), tau, tau.tolist()))
+        x_list, tau_list = x.tolist(), tau.tolist()
+        self._pre = (commands, t_next, x, u, loops, jam, (x_list, tau, tau_list))
+        # and what each drive will sample of it (used where nothing changed by then)
+        jammed = bool(self.jammed if jam is None else jam)  # as _jam(jam) will leave it
+        on = [c.enabled for c in commands]
+        self._pre_actuals = (
+            x,
+            jammed,
+            on,
+            [
+                self._actuals(k, x_list, tau_list if on[k] else None, True, jammed)
+                for k in range(len(on))
+            ],
+        )
 
     def _take_precomputed(self, t: float) -> bool:
         pre, self._pre = self._pre, None

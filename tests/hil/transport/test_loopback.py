@@ -162,7 +162,14 @@ def test_invalid_frame_is_refused_at_send() -> None:
     float_id = can.Message(arbitration_id=0x123, is_extended_id=False)
     float_id.arbitration_id = 291.0  # type: ignore[assignment]  # passes python-can's check
     with LoopbackBus(fresh_channel()) as bus:
-        for bad in (can.Message(arbitration_id=0x800, is_extended_id=False), float_id):
+        too_long = can.Message(arbitration_id=0x1FFFFEC0, is_extended_id=True, data=b"\x00\x00")
+        too_long.dlc = 3  # a data length the frame does not carry
+        for bad in (
+            can.Message(arbitration_id=0x800, is_extended_id=False),
+            can.Message(arbitration_id=0x20000000, is_extended_id=True),  # 30 bits
+            too_long,
+            float_id,
+        ):
             with pytest.raises(can.CanOperationError, match="invalid frame"):
                 bus.send(bad)
         assert bus.stats.sent == 0
