@@ -663,15 +663,15 @@ class Emulator:
         # and what each drive will sample of it (used where nothing changed by then)
         jammed = bool(self.jammed if jam is None else jam)  # as _jam(jam) will leave it
         on = [c.enabled for c in commands]
-        self._pre_actuals = (
-            x,
-            jammed,
-            on,
-            [
+        try:
+            actuals = [
                 self._actuals(k, x_list, tau_list if on[k] else None, True, jammed)
                 for k in range(len(on))
-            ],
-        )
+            ]
+        except (ValueError, OverflowError):  # a state that is not finite: sampled (and said)
+            self._pre_actuals = None  # at the SYNC that adopts it, as without the pipeline
+        else:
+            self._pre_actuals = (x, jammed, on, actuals)
 
     def _take_precomputed(self, t: float) -> bool:
         pre, self._pre = self._pre, None
