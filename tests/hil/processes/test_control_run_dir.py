@@ -91,14 +91,15 @@ def test_a_lockstep_run_slower_than_its_clock_shows_its_progress(
 ) -> None:
     """The progress file (what the supervisor takes a hung controller by) follows the wall
     clock, not the loop's: a lockstep run whose emulator is stopped (SIGSTOP) most of the time,
-    so that its 200 cycles of 1 ms take seconds, still shows its cycles going by."""
+    so that its 1000 cycles of 1 ms take seconds, still shows its cycles going by. (With 200
+    cycles a fast loop did them in 0.97 s: some 11 cycles in each 3 ms the emulator runs.)"""
     spec = spec_of("loopback")
     emu = start_emulator(MOTOR_STEP, spec)
     progress = tmp_path / "progress"
     ctl = subprocess.Popen(
         [
             *(sys.executable, "-m", "hil", "control", str(MOTOR_STEP), "--bus", str(spec)),
-            *("--duration", "0.2", "--progress", str(progress)),
+            *("--duration", "1.0", "--progress", str(progress)),
         ],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
@@ -124,8 +125,8 @@ def test_a_lockstep_run_slower_than_its_clock_shows_its_progress(
         os.kill(emu.proc.pid, signal.SIGCONT)
     _, stderr = ctl.communicate(timeout=scaled(30.0))
     assert ctl.returncode == 0, stderr
-    assert took > 1.5  # slow enough to tell: seconds for what the loop's clock calls 0.2 s
-    intermediate = [d for d in seen if 1 < d < 200]
+    assert took > 1.5  # slow enough to tell: seconds for what the loop's clock calls 1 s
+    intermediate = [d for d in seen if 1 < d < 1000]
     assert len(intermediate) >= int(took / 0.25) // 2, (took, seen)
-    assert progress.read_text().split() == ["200", "200"]
+    assert progress.read_text().split() == ["1000", "1000"]
     emu.stop()
