@@ -14,6 +14,9 @@ plots and recordings read that record and never need the law (nor rebuild it fro
 
 from __future__ import annotations
 
+import os
+import zipfile
+import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -180,21 +183,27 @@ class LawReference:
 
     # -- the file ----------------------------------------------------------------------------
     def save(self, path: Path) -> None:
-        """Write the record as ``.npz`` (absent fields are left out)."""
+        """Write the record as ``.npz`` (absent fields are left out), atomically: a process
+        killed while it writes leaves the file it had, or none, never a part of one."""
         arrays: dict[str, Any] = {}
         for f in fields(self):
             v = getattr(self, f.name)
             if v is not None:
                 arrays[f.name] = np.asarray(v)
-        np.savez_compressed(path, **arrays)
+        path = Path(path)
+        tmp = path.with_name(path.name + ".tmp")
+        with open(tmp, "wb") as out:
+            np.savez_compressed(out, **arrays)
+        os.replace(tmp, path)
 
     @classmethod
     def load(cls, path: Path) -> LawReference | None:
-        """A record written by :meth:`save`, or None if the file is missing or unreadable."""
-        try:
-            with np.load(path, allow_pickle=False) as z:
+        """A record written by :meth:`save`, or None if the file is missing or unreadable (one
+        cut short, as a run stopped by a second Ctrl-C can leave an older bench's)."""
+        try:  # the file opened here: np.load of a path leaves it open where the zip is broken
+            with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
                 data = dict(z)
-        except (OSError, ValueError):
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error):
             return None
         out: dict[str, Any] = {k: data.get(k) for k in (f.name for f in fields(cls))}
         out["name"] = str(out["name"])

@@ -79,6 +79,19 @@ def test_a_missing_or_broken_file_reads_as_none(tmp_path: Path) -> None:
     assert LawReference.load(tmp_path / "bad.npz") is None
 
 
+def test_a_file_cut_short_reads_as_none_and_saving_leaves_no_part_behind(tmp_path: Path) -> None:
+    """A zip cut short (what a process killed while writing left, as a second Ctrl-C of a run
+    did: its report then failed with BadZipFile) reads as no record; saving goes through a
+    temporary file, so the file is always whole."""
+    law, _ = _law("motor_step.toml")
+    LawReference.of(law, np.arange(200) * 1e-3).save(tmp_path / "r.npz")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.npz"]
+    whole = (tmp_path / "r.npz").read_bytes()
+    assert LawReference.load(tmp_path / "r.npz") is not None
+    (tmp_path / "cut.npz").write_bytes(whole[: len(whole) // 2])
+    assert LawReference.load(tmp_path / "cut.npz") is None
+
+
 @pytest.mark.parametrize("n", [0])
 def test_an_empty_run_records_an_empty_reference(n: int) -> None:
     law, _ = _law("motor_step.toml")
