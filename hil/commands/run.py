@@ -171,9 +171,19 @@ class RunPlan:
     #: this one (:attr:`main`); None: every child a new interpreter
     entry_point: Callable[[Any], int] | None = None
 
+    @property
+    def emulator_records(self) -> bool:
+        """Whether the emulator writes its own part of the recording: only where it streams it
+        to a live viewer. Else ``hil run`` writes ``emulator.rrd`` after the run from the
+        emulator's truth records, the same rows (:func:`_record_emulator`), and the emulator
+        loads no rerun: 0.8 s of its start-up, on the run's critical path (the controller waits
+        for its nodes), where the controller loads rerun beside the emulator's start-up."""
+        return self.recording_id is not None and self.viewer_url is not None
+
     def recording_args(self, role: str) -> list[str]:
-        """``--rrd RUN_DIR/<role>.rrd --recording-id ID [--viewer URL]``, or nothing."""
-        if self.recording_id is None:
+        """``--rrd RUN_DIR/<role>.rrd --recording-id ID [--viewer URL]``, or nothing (no
+        recording; the emulator's without a viewer: :attr:`emulator_records`)."""
+        if self.recording_id is None or (role == "emulator" and not self.emulator_records):
             return []
         args = ["--rrd", str(self.out / recording_file(role)), "--recording-id", self.recording_id]
         return args + (["--viewer", self.viewer_url] if self.viewer_url else [])
@@ -407,13 +417,13 @@ def run(args: argparse.Namespace) -> int:
     # report is out sooner after the run ends, and a lockstep run's offline recording is written
     # (its processes leave part of a CPU idle: a cycle is a ping-pong between two of them); in a
     # thread of the lowest priority, which gives way to the run's processes
-    warm_errors: list[str] = []
+    recording_errors: list[str] = []
     warm = threading.Thread(
         target=_meanwhile,
         args=(
             "hil.results.plots" if args.plots != "none" else "hil.results.report",
             record_offline,
-            warm_errors,
+            recording_errors,
         ),
         daemon=True,
     )
@@ -438,6 +448,13 @@ def run(args: argparse.Namespace) -> int:
             warm.start()
         warm.join()
         phases = {}
+        if rid is not None and not plan.emulator_records:
+            t_recording = time.monotonic()
+            try:
+                _record_emulator(out, scenario.name, variant, plant, mode=args.mode, rid=rid)
+            except Exception as err:  # a full disk: the run's report still comes, and says it
+                recording_errors.append(f"emulator recording: {type(err).__name__}: {err}")
+            phases["recording"] = time.monotonic() - t_recording
         if variant.faults and not args.no_reference and not sup.signals:
             t_reference = time.monotonic()
             # lockstep, polling: on the run's CPUs, or (a realtime or --poll-us 0 run) two now
@@ -463,9 +480,9 @@ def run(args: argparse.Namespace) -> int:
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-    if warm_errors:  # the offline recording: said, as a file the report could not write
+    if recording_errors:  # the recordings hil run writes: said, as files the report could not
         said = [report["not_written"]] if report.get("not_written") else []
-        report["not_written"] = "; ".join([*said, *warm_errors])
+        report["not_written"] = "; ".join([*said, *recording_errors])
     report["run_dir"] = str(out)
     if args.junit is not None:
         from hil.results.junit import write_junit
@@ -707,6 +724,46 @@ def _record_offline(
             prefix="offline/",
             draw=False,
         )
+    finally:
+        close_recording(rec)
+
+
+def _record_emulator(
+    out: Path, scenario: str, variant: Any, plant: Any, *, mode: str, rid: str
+) -> None:
+    """The emulator's part of the run's recording (``emulator.rrd``) from what it left in
+    ``out``: its truth records (``truth.npz``, else the rows it wrote as it went: a killed
+    emulator's up to its last batch) and the bus load of each cycle it modelled (the truth's
+    sidecar, from cycle 0 on). Nothing where it left no truth row."""
+    from hil.results.rerun_recording import close_recording, open_for_variant, record_truth
+    from hil.results.rundir import TRUTH, load_json, load_records, sidecar_path
+    from hil.transport.bus_load import cycle_load
+    from plant_emulator.build import initial_state
+
+    truth, _ = load_records(out / TRUTH)
+    if truth is None or not len(truth["q"]):
+        return
+    period = variant.control.period_s
+    wire = load_json(sidecar_path(out / TRUTH))
+    bus_load = None
+    if isinstance(wire, dict) and {"bits", "frames", "bitrate", "cycles"} <= set(wire):
+        loads = [
+            cycle_load(frames, bits, bitrate=wire["bitrate"], period=period)
+            for frames, bits in zip(wire["frames"], wire["bits"], strict=True)
+        ]
+        bus_load = [c.load_pct for c in loads[max(0, len(loads) - wire["cycles"]) :]]
+    q0 = initial_state(plant, variant.plant)[: plant.n]
+    rec = open_for_variant(
+        variant,
+        scenario,
+        mode,
+        mechanism=plant.mechanism,
+        q0=q0,
+        path=out / recording_file("emulator"),
+        recording=rid,
+    )
+    try:
+        record_truth(rec, truth, plant=plant, period=period, q0=q0, bus_load_pct=bus_load)
     finally:
         close_recording(rec)
 

@@ -21,6 +21,9 @@ Phases (s), those the run reached:
     the loop's end to the controller's exit: the safe stop, the records written;
 ``shutdown``
     the controller's exit to the emulator and the recorder stopped (the truth, the frames log);
+``recording``
+    ``hil run`` writing the emulator's part of the run's rerun recording from its truth records
+    (``emulator.rrd``; the emulator itself writes it only where it streams to a live viewer);
 ``reference_run``
     the fault-free reference run beside a run with a fault plan (``hil run``);
 ``report``
@@ -43,6 +46,7 @@ PHASES = (
     "loop",
     "records",
     "shutdown",
+    "recording",
     "reference_run",
     "report",
     "plots",
@@ -65,8 +69,9 @@ def run_phases(
 
     ``run``: run.json (``offline_s``, ``timeline``); ``control``: control.json (``loop_wall_s``,
     ``loop_started_at``); ``report_s``, ``plots_s``: the report's own; ``extra``: phases the
-    caller measured (``reference_run``). A boundary that is missing (a run that failed before
-    its loop, a controller run alone) leaves out the phases it bounds; none is negative.
+    caller measured (``recording``, ``reference_run``). A boundary that is missing (a run that
+    failed before its loop, a controller run alone) leaves out the phases it bounds; none is
+    negative.
     """
     timeline = (run or {}).get("timeline") or {}
     at = {k: _number(v) for k, v in timeline.items()}

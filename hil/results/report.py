@@ -118,8 +118,9 @@ def build_report(
     drives or an emulator of its own) has no truth and may have no frames log: the figures are
     the controller's measurements'. ``plots`` False: no plots (the fault-free reference run
     ``hil run`` makes beside a run with a fault plan, whose figures are the run's ``reference``).
-    ``phases``: phases of the run's wall time the caller measured (``reference_run``), beside
-    those the run's files and the report itself tell (``phases_s``, :mod:`hil.results.phases`).
+    ``phases``: phases of the run's wall time the caller measured (``recording``,
+    ``reference_run``), beside those the run's files and the report itself tell (``phases_s``,
+    :mod:`hil.results.phases`).
     """
     t_report = time.monotonic()
     failures = [failure] if failure else []

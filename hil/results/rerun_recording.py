@@ -1,9 +1,12 @@
 """Rerun recordings of a run: each process logs what only it knows, in columns, off the hot loop.
 
 One run is one rerun *recording* (one recording id, application ``can_hil_bench.<scenario>``);
-each process writes its own ``.rrd`` file of it into the run directory (``emulator.rrd``,
-``controller.rrd``; ``offline.rrd`` from ``hil run`` itself, ``<variant>.rrd`` per variant of
-``hil simulate``), so ``rerun RUN_DIR/*.rrd`` opens the whole run as one recording.
+each ``.rrd`` file of it in the run directory holds what one process knows (``emulator.rrd``,
+``controller.rrd``; ``offline.rrd``, the offline run, from ``hil run`` itself, ``<variant>.rrd``
+per variant of ``hil simulate``), so ``rerun RUN_DIR/*.rrd`` opens the whole run as one
+recording. The controller writes its own; ``hil run`` writes the emulator's from its truth
+records after the run (:func:`record_truth`), except where the emulator streams to a live viewer
+(then it writes its file itself).
 
 Timelines: ``sim_time`` (s since the first control cycle, a duration) and ``cycle`` (the control
 cycle number). Entities (SI units; angles in rad, torques at the joint):
@@ -88,6 +91,7 @@ __all__ = [
     "open_for_variant",
     "open_recording",
     "record_trace",
+    "record_truth",
     "recording_id",
     "recording_name",
     "start_rerun",
@@ -771,6 +775,35 @@ def open_for_process(
         recording=rid,
         viewer_url=args.viewer,
     )
+
+
+def record_truth(
+    rec: rr.RecordingStream,
+    truth: Mapping[str, FloatArray],
+    *,
+    plant: CoupledPlant,
+    period: float,
+    q0: FloatArray,
+    bus_load_pct: FloatArray | Sequence[float] | None = None,
+) -> None:
+    """Log the emulator's part of a bus run from its truth records (``truth.npz``, or the rows
+    it wrote as it went): what its own recording would hold, row for row (the true states,
+    torques and currents of every row, the mechanism drawn from ``q0``, rad, on; the modelled
+    bus load of each cycle from cycle 0 on, where given). Sent :data:`CLOSE_BATCH_ROWS` rows at
+    a time, each flushed to the sink before the next is built, as the emulator's
+    :class:`BatchSender` sends its last rows (a long run's recording never sits in memory whole).
+    """
+    mech = plant.mechanism
+    log = TruthLog(rec, mech, drive_names(mech), plant.servo, period, q0=q0)
+    rows = len(truth["q"])
+    for a in range(0, rows, CLOSE_BATCH_ROWS):
+        if a:
+            flush_recording(rec)
+        b = min(rows, a + CLOSE_BATCH_ROWS)
+        log.send(truth["q"][a:b], truth["qd"][a:b], truth["current"][a:b], truth["tau"][a:b])
+    if bus_load_pct is not None:
+        log.send_bus_load(bus_load_pct)
+    log.finish()
 
 
 def record_trace(

@@ -8,11 +8,15 @@ import signal
 import subprocess
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
 import can
 import pytest
+from rerun.chunk import RrdReader
+
+from hil.results.rundir import load_records
 
 REPO = Path(__file__).resolve().parents[3]
 SCENARIOS = REPO / "scenarios"
@@ -103,6 +107,7 @@ def test_the_report_says_where_the_wall_time_went(motor_lockstep: Any) -> None:
         "loop",
         "records",
         "shutdown",
+        "recording",
         "report",
         "plots",
     ]
@@ -261,6 +266,14 @@ def _pid_of(role: str, out: Path) -> int | None:
     return None
 
 
+def _cycles_done(out: Path) -> int:
+    """The cycles the run's progress file says are done (0 before it is written)."""
+    try:
+        return int((out / ".progress").read_text().split()[0])
+    except (OSError, IndexError, ValueError):
+        return 0
+
+
 def test_killed_emulator_ends_the_run_with_a_report(tmp_path: Path) -> None:
     out = tmp_path / "run"
     proc = subprocess.Popen(
@@ -284,9 +297,8 @@ def test_killed_emulator_ends_the_run_with_a_report(tmp_path: Path) -> None:
     )
     try:
         deadline = time.monotonic() + 60
-        while not (out / ".progress").exists() or (out / ".progress").read_text().split()[:1] == [
-            "0"
-        ]:
+        # some cycles in: the emulator has written truth rows (every 250 cycles at 1 kHz)
+        while _cycles_done(out) < 600:
             assert time.monotonic() < deadline, "the run never started cycling"
             assert proc.poll() is None, proc.communicate()
             time.sleep(0.05)
@@ -315,6 +327,20 @@ def test_killed_emulator_ends_the_run_with_a_report(tmp_path: Path) -> None:
         n = sum(1 for _ in reader)
     assert n == report["frames_logged"] > 0
     assert (out / "report.md").exists()
+    # the emulator's part of the recording, from the truth rows it wrote before it was killed
+    # (hil run writes emulator.rrd from them: a killed emulator leaves its rows, not its file)
+    truth, complete = load_records(out / "truth.npz")
+    assert truth is not None
+    assert not complete
+    assert len(truth["t"]) > 0
+    rows = Counter(
+        c.entity_path
+        for c in RrdReader(out / "emulator.rrd").stream()
+        for _ in range(c.num_rows)
+        if not c.is_static and c.entity_path.endswith("/position_true")
+    )
+    assert len(rows) == truth["q"].shape[1], rows  # every joint
+    assert set(rows.values()) == {len(truth["t"])}, rows
 
 
 def test_what_runs_beside_the_processes_gives_way_and_says_what_failed() -> None:

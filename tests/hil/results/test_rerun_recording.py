@@ -324,10 +324,17 @@ def test_each_process_logs_what_only_it_knows(bus_run: Any) -> None:
     assert not any(e.startswith("/mechanism") for e in off.rows)
 
 
-def test_the_plan_passes_the_recording_to_both_children(tmp_path: Path) -> None:
+def test_the_plan_passes_the_recording_to_both_children_with_a_viewer(tmp_path: Path) -> None:
     rid = "motor_step.fuzzy_pid.lockstep.x"
     plan = RunPlan(SCENARIOS / "motor_step.toml", "fuzzy_pid", "lockstep", "loopback:t", tmp_path)
     assert plan.recording_args("emulator") == []  # --no-recording: nothing to pass
+    # no viewer: the controller writes its own part, hil run the emulator's (from its truth)
+    plan = dataclasses.replace(plan, recording_id=rid)
+    _, emulator, controller = plan.children()
+    assert "--rrd" not in emulator.argv
+    assert "--recording-id" not in emulator.argv
+    assert controller.argv[controller.argv.index("--rrd") + 1] == str(tmp_path / "controller.rrd")
+    assert plan.emulator_records is False
     plan = dataclasses.replace(plan, recording_id=rid, viewer_url="rerun+http://127.0.0.1:1/proxy")
     recorder, emulator, controller = plan.children()
     for child, role in ((emulator, "emulator"), (controller, "controller")):
