@@ -4,7 +4,9 @@ A bus run's directory (``hil run``, or ``hil control --run-dir`` for the control
 truth, no frames log) describes itself in ``run.json`` (scenario path, variant,
 mode, bus, the ``--duration``/``--rate`` overrides, the supervisor's outcome); ``report.json``,
 ``report.md``, ``bus_load_per_cycle.npy`` and ``plots/`` are rebuilt from ``control.npz``,
-``control.json``, ``truth.npz``, ``frames.blf``, ``offline.json`` and ``offline_trace.npz``.
+``control.json``, ``truth.npz``, ``frames.blf``, ``offline.json`` and ``offline_trace.npz``; a
+missing ``emulator.rrd`` of a run that recorded (a ``hil run`` killed before it wrote it) is
+written from the emulator's truth records.
 An offline run's directory (``hil simulate``) is rebuilt from its ``report.json`` and
 ``trace_<variant>.npz`` files: the figures are computed again from the traces, and the plots
 drawn again (the recordings are left as they are). The scenario file must still be where the
@@ -20,7 +22,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from hil.results.rundir import REPORT_JSON, RUN_JSON
+from hil.results.rundir import REPORT_JSON, RUN_JSON, recording_file
 
 __all__ = ["rebuild", "register"]
 
@@ -114,16 +116,28 @@ def _rebuild_bus_run(
     if described.get("rate_hz") is not None:
         control = dataclasses.replace(control, rate_hz=float(described["rate_hz"]))
     variant = dataclasses.replace(variant, control=control)
+    plant = build_plant(variant.plant)  # the model of the run, built once, handed down
+    mode = str(described.get("mode", "lockstep"))
+    not_written = []
+    rid = described.get("recording_id")
+    if rid and not (run_dir / recording_file("emulator")).exists():
+        # a hil run that was killed before it wrote the emulator's part: from its truth now
+        from hil.results.rerun_recording import write_emulator_recording
+
+        error = write_emulator_recording(run_dir, scenario.name, variant, plant, mode=mode, rid=rid)
+        if error is not None:
+            not_written.append(error)
     report = build_report(
         run_dir,
         scenario,
         variant,
-        build_plant(variant.plant),  # the model of the run, built once, handed down
-        mode=str(described.get("mode", "lockstep")),
+        plant,
+        mode=mode,
         bus=str(described.get("bus", "")),
         failure=described.get("failure"),
         exit_codes=described.get("exit_codes") or {},
         controller_only=bool(described.get("controller_only")),
+        not_written=not_written,
     )
     report["run_dir"] = str(run_dir)
     return report

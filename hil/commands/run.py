@@ -2,9 +2,11 @@
 
 The bench's main job: the recorder, the plant emulator and the controller as three OS processes on
 one bus, watched by this one; then the report (``report.json``, ``report.md``) beside the offline
-run of the same variant, with its plots (``plots/*.png``). Each process writes its part of the
-run's rerun recording (``emulator.rrd``, ``controller.rrd``, and ``offline.rrd`` for the offline
-run): ``rerun RUN_DIR/*.rrd`` opens it; ``--viewer`` streams it live to a viewer as well. Exit
+run of the same variant, with its plots (``plots/*.png``). The run's rerun recording is a file
+per process, each with what it knows (``controller.rrd``, written by the controller;
+``emulator.rrd``, written here from the emulator's truth records after the run, by the emulator
+itself where it streams to a viewer; ``offline.rrd``, the offline run): ``rerun RUN_DIR/*.rrd``
+opens it; ``--viewer`` streams it live to a viewer as well. Exit
 status: 0 when the run went well and every target of the scenario's
 specification passed, 1 when the run failed, 3 when it ran but a target failed.
 """
@@ -21,7 +23,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -157,7 +159,8 @@ class RunPlan:
     #: the CPUs of the emulator and the controller (None: the OS's choice; :func:`run_cpus`)
     cpus: tuple[int, int] | None = None
     extra_control: list[str] = field(default_factory=list)
-    #: the run's rerun recording id (None: no recording); each child writes its own .rrd of it
+    #: the run's rerun recording id (None: no recording): the controller writes its part, the
+    #: emulator its own only where it streams to a viewer (:attr:`emulator_records`)
     recording_id: str | None = None
     #: stream the recording live to the viewer at this URL as well
     viewer_url: str | None = None
@@ -175,7 +178,8 @@ class RunPlan:
     def emulator_records(self) -> bool:
         """Whether the emulator writes its own part of the recording: only where it streams it
         to a live viewer. Else ``hil run`` writes ``emulator.rrd`` after the run from the
-        emulator's truth records, the same rows (:func:`_record_emulator`), and the emulator
+        emulator's truth records, the same rows
+        (:func:`~hil.results.rerun_recording.write_emulator_recording`), and the emulator
         loads no rerun: 0.8 s of its start-up, on the run's critical path (the controller waits
         for its nodes), where the controller loads rerun beside the emulator's start-up."""
         return self.recording_id is not None and self.viewer_url is not None
@@ -413,18 +417,18 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.quiet and sys.stderr.isatty(),
         stalls=_stalls(variant, out),
     )
-    # while the run goes (this process only watches it): the report's modules load, so that the
-    # report is out sooner after the run ends, and a lockstep run's offline recording is written
-    # (its processes leave part of a CPU idle: a cycle is a ping-pong between two of them); in a
-    # thread of the lowest priority, which gives way to the run's processes
+    # while the run goes (this process only watches it): the report's modules load (and rerun,
+    # for the emulator's recording), so that the report is out sooner after the run ends, and a
+    # lockstep run's offline recording is written (its processes leave part of a CPU idle: a
+    # cycle is a ping-pong between two of them); in a thread of the lowest priority, which
+    # gives way to the run's processes
     recording_errors: list[str] = []
+    modules = ["hil.results.plots" if args.plots != "none" else "hil.results.report"]
+    if rid is not None and not plan.emulator_records:
+        modules.append("hil.results.rerun_recording")
     warm = threading.Thread(
         target=_meanwhile,
-        args=(
-            "hil.results.plots" if args.plots != "none" else "hil.results.report",
-            record_offline,
-            recording_errors,
-        ),
+        args=(modules, record_offline, recording_errors),
         daemon=True,
     )
     from hil.processes.clock import process_settings
@@ -449,12 +453,19 @@ def run(args: argparse.Namespace) -> int:
         warm.join()
         phases = {}
         if rid is not None and not plan.emulator_records:
-            t_recording = time.monotonic()
-            try:
-                _record_emulator(out, scenario.name, variant, plant, mode=args.mode, rid=rid)
-            except Exception as err:  # a full disk: the run's report still comes, and says it
-                recording_errors.append(f"emulator recording: {type(err).__name__}: {err}")
-            phases["recording"] = time.monotonic() - t_recording
+            from hil.results.rerun_recording import write_emulator_recording
+
+            if sup.hurried:  # a second Ctrl-C: out now; `hil report` writes it later
+                recording_errors.append("emulator recording: not written (a second signal)")
+            else:
+                t_recording = time.monotonic()
+                error = write_emulator_recording(
+                    out, scenario.name, variant, plant, mode=args.mode, rid=rid
+                )
+                if error is not None:
+                    recording_errors.append(error)
+                # in run.json, beside offline_s: a phase of the run that `hil report` finds again
+                _add_to_run_json(out / RUN_JSON, recording_s=time.monotonic() - t_recording)
         if variant.faults and not args.no_reference and not sup.signals:
             t_reference = time.monotonic()
             # lockstep, polling: on the run's CPUs, or (a realtime or --poll-us 0 run) two now
@@ -476,13 +487,11 @@ def run(args: argparse.Namespace) -> int:
             exit_codes=sup.exit_codes,
             phases=phases,
             plots=args.plots != "none",
+            not_written=recording_errors,  # the recordings hil run writes, said in the report
         )
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-    if recording_errors:  # the recordings hil run writes: said, as files the report could not
-        said = [report["not_written"]] if report.get("not_written") else []
-        report["not_written"] = "; ".join([*said, *recording_errors])
     report["run_dir"] = str(out)
     if args.junit is not None:
         from hil.results.junit import write_junit
@@ -653,14 +662,28 @@ def _prepare_out(out: Path, *, overwrite: bool) -> None:
     out.mkdir(parents=True, exist_ok=True)
 
 
-def _meanwhile(module: str, record_offline: Callable[[], None] | None, errors: list[str]) -> None:
-    """What ``hil run`` does while its processes run: load ``module`` (the report's), then write
-    the offline recording (``record_offline``); at the lowest priority (``nice`` 19 for this
-    thread alone: Linux keeps a nice value per thread). What fails of the recording goes to
-    ``errors``, said in the report."""
+def _add_to_run_json(path: Path, **fields: object) -> None:
+    """``fields`` into the run.json the supervisor wrote (left as it is where it does not read
+    or cannot be written: a full disk)."""
+    from hil.results.rundir import load_json, write_json_atomic
+
+    described = load_json(path)
+    if isinstance(described, dict):
+        with contextlib.suppress(OSError):
+            write_json_atomic(path, {**described, **fields})
+
+
+def _meanwhile(
+    modules: Sequence[str], record_offline: Callable[[], None] | None, errors: list[str]
+) -> None:
+    """What ``hil run`` does while its processes run: load ``modules`` (the report's, rerun's
+    glue), then write the offline recording (``record_offline``); at the lowest priority
+    (``nice`` 19 for this thread alone: Linux keeps a nice value per thread). What fails of the
+    recording goes to ``errors``, said in the report."""
     with contextlib.suppress(OSError, AttributeError):
         os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
-    importlib.import_module(module)
+    for module in modules:
+        importlib.import_module(module)
     if record_offline is not None:
         try:
             record_offline()
@@ -724,46 +747,6 @@ def _record_offline(
             prefix="offline/",
             draw=False,
         )
-    finally:
-        close_recording(rec)
-
-
-def _record_emulator(
-    out: Path, scenario: str, variant: Any, plant: Any, *, mode: str, rid: str
-) -> None:
-    """The emulator's part of the run's recording (``emulator.rrd``) from what it left in
-    ``out``: its truth records (``truth.npz``, else the rows it wrote as it went: a killed
-    emulator's up to its last batch) and the bus load of each cycle it modelled (the truth's
-    sidecar, from cycle 0 on). Nothing where it left no truth row."""
-    from hil.results.rerun_recording import close_recording, open_for_variant, record_truth
-    from hil.results.rundir import TRUTH, load_json, load_records, sidecar_path
-    from hil.transport.bus_load import cycle_load
-    from plant_emulator.build import initial_state
-
-    truth, _ = load_records(out / TRUTH)
-    if truth is None or not len(truth["q"]):
-        return
-    period = variant.control.period_s
-    wire = load_json(sidecar_path(out / TRUTH))
-    bus_load = None
-    if isinstance(wire, dict) and {"bits", "frames", "bitrate", "cycles"} <= set(wire):
-        loads = [
-            cycle_load(frames, bits, bitrate=wire["bitrate"], period=period)
-            for frames, bits in zip(wire["frames"], wire["bits"], strict=True)
-        ]
-        bus_load = [c.load_pct for c in loads[max(0, len(loads) - wire["cycles"]) :]]
-    q0 = initial_state(plant, variant.plant)[: plant.n]
-    rec = open_for_variant(
-        variant,
-        scenario,
-        mode,
-        mechanism=plant.mechanism,
-        q0=q0,
-        path=out / recording_file("emulator"),
-        recording=rid,
-    )
-    try:
-        record_truth(rec, truth, plant=plant, period=period, q0=q0, bus_load_pct=bus_load)
     finally:
         close_recording(rec)
 

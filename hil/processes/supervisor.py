@@ -586,6 +586,12 @@ class Supervisor:
     def _hurry(self) -> bool:
         return len(self.signals) > 1
 
+    @property
+    def hurried(self) -> bool:
+        """Whether a second signal came: the children were killed at once, and whoever runs
+        this supervisor is asked to end without what can wait."""
+        return self._hurry()
+
     def _flags(self) -> list[Path]:
         """The files the children signal through, cleared before and after a run."""
         ready = [c.ready_file for c in self.children if c.ready_file is not None]

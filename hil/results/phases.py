@@ -23,7 +23,8 @@ Phases (s), those the run reached:
     the controller's exit to the emulator and the recorder stopped (the truth, the frames log);
 ``recording``
     ``hil run`` writing the emulator's part of the run's rerun recording from its truth records
-    (``emulator.rrd``; the emulator itself writes it only where it streams to a live viewer);
+    (``emulator.rrd``; the emulator itself writes it only where it streams to a live viewer):
+    run.json's ``recording_s``;
 ``reference_run``
     the fault-free reference run beside a run with a fault plan (``hil run``);
 ``report``
@@ -67,11 +68,11 @@ def run_phases(
 ) -> dict[str, float]:
     """The phases of a run (s, rounded to the ms), in :data:`PHASES` order, those known.
 
-    ``run``: run.json (``offline_s``, ``timeline``); ``control``: control.json (``loop_wall_s``,
-    ``loop_started_at``); ``report_s``, ``plots_s``: the report's own; ``extra``: phases the
-    caller measured (``recording``, ``reference_run``). A boundary that is missing (a run that
-    failed before its loop, a controller run alone) leaves out the phases it bounds; none is
-    negative.
+    ``run``: run.json (``offline_s``, ``recording_s``, ``timeline``); ``control``: control.json
+    (``loop_wall_s``, ``loop_started_at``); ``report_s``, ``plots_s``: the report's own;
+    ``extra``: phases the caller measured (``reference_run``). A boundary that is missing (a
+    run that failed before its loop, a controller run alone) leaves out the phases it bounds;
+    none is negative.
     """
     timeline = (run or {}).get("timeline") or {}
     at = {k: _number(v) for k, v in timeline.items()}
@@ -84,6 +85,7 @@ def run_phases(
         "loop": loop if loop_start is not None else None,
         "records": _between(loop_end, at.get("controller_exited")),
         "shutdown": _between(at.get("controller_exited"), at.get("stopped")),
+        "recording": _number((run or {}).get("recording_s")),
         "report": report_s,
         "plots": plots_s,
         **dict(extra or {}),

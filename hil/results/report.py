@@ -17,7 +17,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -109,6 +109,7 @@ def build_report(
     controller_only: bool = False,
     plots: bool = True,
     phases: Mapping[str, float] | None = None,
+    not_written: Sequence[str] = (),
 ) -> dict[str, Any]:
     """Assemble the report of the run in ``run_dir`` (and write report.json and report.md).
 
@@ -118,9 +119,10 @@ def build_report(
     drives or an emulator of its own) has no truth and may have no frames log: the figures are
     the controller's measurements'. ``plots`` False: no plots (the fault-free reference run
     ``hil run`` makes beside a run with a fault plan, whose figures are the run's ``reference``).
-    ``phases``: phases of the run's wall time the caller measured (``recording``,
-    ``reference_run``), beside those the run's files and the report itself tell (``phases_s``,
-    :mod:`hil.results.phases`).
+    ``phases``: phases of the run's wall time the caller measured (``reference_run``), beside
+    those the run's files and the report itself tell (``phases_s``, :mod:`hil.results.phases`).
+    ``not_written``: files of the run the caller could not write (its recordings), said in
+    ``not_written`` with any of the report's own.
     """
     t_report = time.monotonic()
     failures = [failure] if failure else []
@@ -255,13 +257,16 @@ def build_report(
         plots_s=plots_s,
         extra=phases,
     )
+    if not_written:
+        report["not_written"] = "; ".join(not_written)
     try:
         write_json(run_dir / REPORT_JSON, report)
         np.save(run_dir / BUS_LOAD_PER_CYCLE, np.asarray(per_cycle, dtype=float))
         write_markdown(run_dir / REPORT_MD, report)
     except OSError as err:  # a full disk: the caller still has the report to print
-        report["not_written"] = f"{err.strerror or err}: {err.filename or run_dir}"
-        log.error("report not written in full: %s", report["not_written"])
+        own = f"{err.strerror or err}: {err.filename or run_dir}"
+        report["not_written"] = "; ".join([own, *not_written])
+        log.error("report not written in full: %s", own)
     return report
 
 

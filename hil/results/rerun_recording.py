@@ -55,6 +55,8 @@ import sys
 import threading
 import time
 import urllib.parse
+import zipfile
+import zlib
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -68,7 +70,17 @@ from hil.core.config import Variant
 from hil.core.errors import ProtocolError
 from hil.results.drawing import bounds, drawing
 from hil.results.references import LawReference
-from hil.results.rundir import recording_id, recording_name  # here too: this module's API
+from hil.results.rundir import (
+    TRUTH,
+    load_json,
+    load_records,
+    recording_file,
+    recording_id,  # here too: this module's API
+    recording_name,
+    sidecar_path,
+)
+from hil.transport.bus_load import cycle_load
+from plant_emulator.build import initial_state
 from plant_emulator.mechanisms.base import FloatArray, Mechanism
 from plant_emulator.plant import CoupledPlant
 
@@ -96,6 +108,7 @@ __all__ = [
     "recording_name",
     "start_rerun",
     "viewer_listening",
+    "write_emulator_recording",
 ]
 
 log = logging.getLogger("hil.results.rerun_recording")
@@ -804,6 +817,53 @@ def record_truth(
     if bus_load_pct is not None:
         log.send_bus_load(bus_load_pct)
     log.finish()
+
+
+def write_emulator_recording(
+    run_dir: Path, scenario: str, variant: Variant, plant: CoupledPlant, *, mode: str, rid: str
+) -> str | None:
+    """The emulator's part of a bus run's recording (``emulator.rrd``), written from what the
+    emulator left in ``run_dir``: its truth records (``truth.npz``, else the rows it wrote as it
+    went: a killed emulator's up to its last batch) and the bus load of each cycle it modelled
+    (the truth's sidecar; left out where that is missing or does not read). ``hil run`` calls it
+    after the run, ``hil report`` where the file is missing (a ``hil run`` killed before it got
+    there). Nothing is written where the emulator left no truth row. Returns what failed, said
+    (None: written, or nothing to write); never raises for the run's report."""
+    try:
+        truth, _ = load_records(run_dir / TRUTH)
+    except (OSError, ValueError, EOFError, zlib.error, zipfile.BadZipFile) as err:
+        return f"emulator recording: truth unreadable: {type(err).__name__}: {err}"
+    if truth is None or not len(truth.get("q", ())):
+        return None
+    period = variant.control.period_s
+    bus_load = None
+    wire: Any = load_json(sidecar_path(run_dir / TRUTH))
+    try:  # the emulator's own account: every cycle from its first SYNC, from t = 0 on here
+        loads = [
+            cycle_load(int(frames), int(bits), bitrate=float(wire["bitrate"]), period=period)
+            for frames, bits in zip(wire["frames"], wire["bits"], strict=True)
+        ]
+        bus_load = [c.load_pct for c in loads[max(0, len(loads) - int(wire["cycles"])) :]]
+    except (TypeError, KeyError, ValueError, ZeroDivisionError):  # missing or malformed
+        log.warning("%s: no bus load for the emulator's recording", sidecar_path(run_dir / TRUTH))
+    q0 = initial_state(plant, variant.plant)[: plant.n]
+    try:
+        rec = open_for_variant(
+            variant,
+            scenario,
+            mode,
+            mechanism=plant.mechanism,
+            q0=q0,
+            path=run_dir / recording_file("emulator"),
+            recording=rid,
+        )
+        try:
+            record_truth(rec, truth, plant=plant, period=period, q0=q0, bus_load_pct=bus_load)
+        finally:
+            close_recording(rec)
+    except Exception as err:  # a full disk, a truth of another plant: said, the report comes
+        return f"emulator recording: {type(err).__name__}: {err}"
+    return None
 
 
 def record_trace(

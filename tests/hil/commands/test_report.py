@@ -10,7 +10,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
+from rerun.chunk import RrdReader
 
 from hil.commands.report import rebuild
 from hil.core.config import load_scenario
@@ -63,6 +65,29 @@ def test_bus_run_rebuilt_from_its_files(motor_bus_run: Any, tmp_path: Path) -> N
     for p in report["plots"]:
         assert (copy / p["file"]).stat().st_size > 15_000
     assert _markdown(copy / "report.md") == _markdown(out / "report.md")
+
+
+def test_a_missing_emulator_recording_is_written_from_the_truth(
+    motor_bus_run: Any, tmp_path: Path
+) -> None:
+    """A ``hil run`` killed before it wrote ``emulator.rrd`` (it writes it after its processes
+    end): ``hil report`` writes it from the emulator's truth records."""
+    _, out = motor_bus_run
+    copy = tmp_path / "run"
+    shutil.copytree(out, copy)
+    (copy / "emulator.rrd").unlink()
+    report = rebuild(copy)
+    assert "not_written" not in report
+    truth = np.load(copy / "truth.npz")
+    rows = sum(
+        c.num_rows
+        for c in RrdReader(copy / "emulator.rrd").stream()
+        if c.entity_path == "/joints/shaft/position_true" and not c.is_static
+    )
+    assert rows == len(truth["t"]) > 0
+    before = (copy / "emulator.rrd").stat().st_mtime_ns
+    rebuild(copy)  # there now: left as it is
+    assert (copy / "emulator.rrd").stat().st_mtime_ns == before
 
 
 def test_a_frames_log_with_lost_frames_fails_its_verdict(

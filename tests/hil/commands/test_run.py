@@ -358,7 +358,7 @@ def test_what_runs_beside_the_processes_gives_way_and_says_what_failed() -> None
         raise OSError(28, "No space left on device")
 
     errors: list[str] = []
-    t = threading.Thread(target=_meanwhile, args=("json", record, errors))
+    t = threading.Thread(target=_meanwhile, args=(["json"], record, errors))
     t.start()
     t.join()
     assert seen["nice"] == 19

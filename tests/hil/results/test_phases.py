@@ -6,6 +6,7 @@ from hil.results.phases import PHASES, run_phases
 
 RUN = {
     "offline_s": 1.5,
+    "recording_s": 0.2,
     "timeline": {
         "started": 100.0,
         "recorder_ready": 100.4,
@@ -19,16 +20,14 @@ CONTROL = {"loop_started_at": 103.0, "loop_wall_s": 6.0}
 
 
 def test_each_phase_is_the_time_between_its_two_stamps() -> None:
-    phases = run_phases(
-        RUN, CONTROL, report_s=0.7, plots_s=2.25, extra={"recording": 0.2, "reference_run": 4.0}
-    )
+    phases = run_phases(RUN, CONTROL, report_s=0.7, plots_s=2.25, extra={"reference_run": 4.0})
     assert phases == {
         "offline": 1.5,
         "start_up": 3.0,  # the supervisor's start to the loop's first cycle
         "loop": 6.0,
         "records": 1.0,  # the loop's end (109) to the controller's exit
         "shutdown": 0.5,
-        "recording": 0.2,  # hil run's emulator.rrd, from the truth
+        "recording": 0.2,  # hil run's emulator.rrd, from the truth (run.json's recording_s)
         "reference_run": 4.0,
         "report": 0.7,
         "plots": 2.25,

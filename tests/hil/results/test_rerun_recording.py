@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 import signal
 import socket
 import threading
@@ -41,6 +42,7 @@ from hil.results.rerun_recording import (
     record_trace,
     recording_id,
     start_rerun,
+    write_emulator_recording,
 )
 from plant_emulator.build import build_plant
 from plant_emulator.mechanisms import Excavator, Gymnast
@@ -405,6 +407,63 @@ def test_live_viewer_gets_the_run_in_batches(
     assert (application_id("motor_step"), rid) in live.recordings
     assert live.rows["/joints/shaft/position_true"] >= report["cycles"]  # the emulator's part
     assert live.rows["/mechanism/links"] > 0
+    # with a viewer the emulator writes emulator.rrd itself; without one hil run writes it from
+    # the emulator's truth records: the two hold the same rows, value for value
+    own = Rrd(out / "emulator.rrd")
+    copy = tmp_path / "from_truth"
+    copy.mkdir()
+    for name in ("truth.npz", "truth.npz.json"):
+        shutil.copy(out / name, copy / name)
+    sc = load_scenario(SCENARIOS / "motor_step.toml")
+    variant = dataclasses.replace(
+        sc.variants[0], control=dataclasses.replace(sc.variants[0].control, duration_s=2.0)
+    )
+    plant = build_plant(variant.plant)
+    assert write_emulator_recording(copy, sc.name, variant, plant, mode="lockstep", rid=rid) is None
+    written = Rrd(copy / "emulator.rrd")
+    assert written.recordings == own.recordings
+    assert written.rows == own.rows
+    assert written.static == own.static
+    for entity in own.rows:
+        if "Scalars:scalars" in own._columns[entity]:
+            cyc, val = own.scalars(entity)
+            cyc2, val2 = written.scalars(entity)
+            np.testing.assert_array_equal(cyc2, cyc, err_msg=entity)
+            np.testing.assert_array_equal(val2, val, err_msg=entity)
+    assert own.rows["/bus/load_pct"] >= report["cycles"]
+
+
+def test_the_emulators_recording_from_a_truth_whose_sidecar_does_not_read(
+    bus_run: Any, tmp_path: Path
+) -> None:
+    """A sidecar cut short or malformed costs the recording its bus load, not its rows; no
+    truth at all, no file (and nothing said: the run's failure says why)."""
+    _, out = bus_run
+    rid = json.loads((out / "run.json").read_text())["recording_id"]
+    sc = load_scenario(SCENARIOS / "motor_step.toml")
+    variant = dataclasses.replace(
+        sc.variants[0], control=dataclasses.replace(sc.variants[0].control, duration_s=0.2)
+    )
+    plant = build_plant(variant.plant)
+    truth = np.load(out / "truth.npz")
+    for sidecar in ('{"bits": [1, 2], "frames": [1], "bitrate": 1e6, "cycles": 2}', "{not json"):
+        copy = tmp_path / f"run{len(sidecar)}"
+        copy.mkdir()
+        shutil.copy(out / "truth.npz", copy / "truth.npz")
+        (copy / "truth.npz.json").write_text(sidecar)
+        assert (
+            write_emulator_recording(copy, sc.name, variant, plant, mode="lockstep", rid=rid)
+            is None
+        )
+        rrd = Rrd(copy / "emulator.rrd")
+        assert rrd.rows["/joints/shaft/position_true"] == len(truth["t"])
+        assert "/bus/load_pct" not in rrd.rows
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert (
+        write_emulator_recording(empty, sc.name, variant, plant, mode="lockstep", rid=rid) is None
+    )
+    assert not (empty / "emulator.rrd").exists()
 
 
 def test_a_viewer_that_is_not_there_costs_the_files_nothing(
