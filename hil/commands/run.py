@@ -452,20 +452,6 @@ def run(args: argparse.Namespace) -> int:
             warm.start()
         warm.join()
         phases = {}
-        if rid is not None and not plan.emulator_records:
-            from hil.results.rerun_recording import write_emulator_recording
-
-            if sup.hurried:  # a second Ctrl-C: out now; `hil report` writes it later
-                recording_errors.append("emulator recording: not written (a second signal)")
-            else:
-                t_recording = time.monotonic()
-                error = write_emulator_recording(
-                    out, scenario.name, variant, plant, mode=args.mode, rid=rid
-                )
-                if error is not None:
-                    recording_errors.append(error)
-                # in run.json, beside offline_s: a phase of the run that `hil report` finds again
-                _add_to_run_json(out / RUN_JSON, recording_s=time.monotonic() - t_recording)
         if variant.faults and not args.no_reference and not sup.signals:
             t_reference = time.monotonic()
             # lockstep, polling: on the run's CPUs, or (a realtime or --poll-us 0 run) two now
@@ -476,6 +462,22 @@ def run(args: argparse.Namespace) -> int:
                 plan, scenario, variant, plant, quiet=args.quiet, active=active, cpus=ref_cpus
             )
             phases["reference_run"] = time.monotonic() - t_reference
+        if rid is not None and not plan.emulator_records:
+            from hil.results.rerun_recording import write_emulator_recording
+
+            # after the reference run: its processes are forked from here, and none beside the
+            # recording's threads
+            if any(s.hurried for s in active):  # a second Ctrl-C: `hil report` writes it later
+                recording_errors.append("emulator recording: not written (a second signal)")
+            else:
+                t_recording = time.monotonic()
+                error = write_emulator_recording(
+                    out, scenario.name, variant, plant, mode=args.mode, rid=rid
+                )
+                if error is not None:
+                    recording_errors.append(error)
+                # in run.json, beside offline_s: a phase of the run that `hil report` finds again
+                _add_to_run_json(out / RUN_JSON, recording_s=time.monotonic() - t_recording)
         report = build_report(
             out,
             scenario,
