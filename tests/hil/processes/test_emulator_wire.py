@@ -23,7 +23,7 @@ from drives.objects import eds_path
 from drives.trace import sdo_upload
 from hil.core.config import load_scenario
 from hil.processes.emulator import ENCODER_RANGE_REVS
-from hil.testing import CYCLIC_MODES, assert_sdo_abort, base_node_402, remote_node
+from hil.testing import CYCLIC_MODES, assert_sdo_abort, base_node_402, remote_node, scaled
 from plant_emulator.build import build_mechanism
 
 from .conftest import (
@@ -64,6 +64,10 @@ def gymnast(
 def wire(gymnast: EmulatorProcess) -> Iterator[Wire]:
     """A bus of the test's own; every node reset to its power-on state first."""
     w = Wire(gymnast.spec)
+    # what the emulator still answers of the test before (a lockstep emulator serves every SYNC
+    # it got, and canopen's SYNC thread sent them faster than a user-mode kernel's emulator
+    # answers: CI once saw twelve of node 3's TPDOs here) comes before the reset, not after it
+    w.collect(quiet=scaled(0.3))
     boot = w.exchange("000#8100", count=4)  # NMT reset node, all nodes
     assert sorted(boot) == ["701#00", "702#00", "703#00", "704#00"]
     yield w

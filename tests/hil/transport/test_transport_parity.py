@@ -2,10 +2,12 @@
 CAN-ID, over the loopback transport and over SocketCAN vcan0 (run under ``hil vcan`` where the
 kernel has no vcan: ``hil vcan -- pytest -m socketcan``).
 
-What is compared is every frame before the last SYNC of the shorter log: start-up, every control
-cycle of the run and what follows as far as both logs go. After its last cycle the controller
-goes on sending SYNC and heartbeats until ``hil run`` stops it, on the wall clock, so how long
-that tail is depends on the machine, not on the transport.
+What is compared is every frame before the run's 201st SYNC (0-based :data:`COMPARED`): the
+start-up and the control cycles of the 0.2 s run. After its last cycle the controller goes on
+sending SYNC and heartbeats until ``hil run`` stops it, on the wall clock, without waiting for
+the emulator's answers: how long that tail is, and whether a node's heartbeat due at one of its
+SYNCs reaches the log before the next SYNC, depends on the machine, not on the transport (CI
+once saw node 3's one heartbeat fall on either side of the shorter log's last SYNC).
 """
 
 from __future__ import annotations
@@ -24,6 +26,9 @@ from hil.transport.bus import BusSpec
 
 REPO = Path(__file__).resolve().parents[3]
 SYNC = 0x080
+#: frames before this SYNC (0-based) are compared: no later than the first after the run's
+#: 200 cycles, lockstep all of them (each waits for the emulator's answers to the one before)
+COMPARED = 200
 
 
 def _lockstep_frames(spec: BusSpec, scenario: str, out: Path) -> list[can.Message]:
@@ -75,10 +80,10 @@ def test_lockstep_frames_per_can_id_are_the_same_over_loopback_and_vcan(
     vcan = socketcan_spec("vcan0")
     loopback_log = _lockstep_frames(BusSpec("loopback", "parity"), scenario, tmp_path / "lo")
     vcan_log = _lockstep_frames(vcan, scenario, tmp_path / "vcan0")
-    common = min(_syncs(loopback_log), _syncs(vcan_log)) - 1  # the shorter log's last SYNC
-    assert common >= 200  # every cycle of the run (each log holds all of its own run)
-    loopback = _per_id_before_sync(loopback_log, common)
-    socketcan = _per_id_before_sync(vcan_log, common)
+    # every cycle of the run and a SYNC after it (each log holds all of its own run)
+    assert min(_syncs(loopback_log), _syncs(vcan_log)) > COMPARED
+    loopback = _per_id_before_sync(loopback_log, COMPARED)
+    socketcan = _per_id_before_sync(vcan_log, COMPARED)
     assert sorted(socketcan) == sorted(loopback)
     for can_id in sorted(loopback):
         assert socketcan[can_id] == loopback[can_id], f"CAN-ID 0x{can_id:03X} differs"
