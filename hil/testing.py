@@ -162,17 +162,6 @@ def base_node_402(network: canopen.Network, node_id: int) -> BaseNode402:
     QUICK STOP ACTIVE, so that canopen can see the state), its PDOs read, NMT OPERATIONAL. The
     caller starts SYNC and RPDO 1 (and stops them)."""
     node = BaseNode402(node_id, str(eds_path()))
-    # canopen's waits for a state, a mode and a TPDO are deadlines of a quick machine (0.2-0.8
-    # s): stretched as the others (:func:`scaled`; under hil vcan's user-mode kernel, on a slow
-    # host, CI once ran out of the 0.8 s a walk to OPERATION ENABLED may take)
-    for name in (
-        "TIMEOUT_RESET_FAULT",
-        "TIMEOUT_SWITCH_OP_MODE",
-        "TIMEOUT_SWITCH_STATE_FINAL",
-        "TIMEOUT_SWITCH_STATE_SINGLE",
-        "TIMEOUT_CHECK_TPDO",
-    ):
-        setattr(node, name, scaled(getattr(BaseNode402, name)))
     network.add_node(node)
     boot(node)
     node.sdo[0x605A].raw = 6

@@ -213,8 +213,11 @@ def test_pdo_configuration_and_one_cycle_latch(master: canopen.Network) -> None:
 
 def test_base_node_402_walks_switches_modes_and_stops(master: canopen.Network) -> None:
     node = base_node_402(master, 3)
-    master.sync.start(0.005)
-    node.rpdo[1].start(0.005)
+    # SYNC and RPDO 1 every 20 ms: a lockstep emulator serves every SYNC it gets, and one in a
+    # user-mode kernel on a slow host fell behind a 5 ms SYNC (its TPDOs came later and later,
+    # and canopen's walk to OPERATION ENABLED ran out of its deadline in CI)
+    master.sync.start(0.02)
+    node.rpdo[1].start(0.02)
     try:
         for mode in CYCLIC_MODES:
             node.op_mode = mode
