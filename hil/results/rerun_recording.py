@@ -807,16 +807,16 @@ def record_truth(
     :class:`BatchSender` sends its last rows (a long run's recording never sits in memory whole).
     """
     mech = plant.mechanism
-    log = TruthLog(rec, mech, drive_names(mech), plant.servo, period, q0=q0)
+    sent = TruthLog(rec, mech, drive_names(mech), plant.servo, period, q0=q0)
     rows = len(truth["q"])
     for a in range(0, rows, CLOSE_BATCH_ROWS):
         if a:
             flush_recording(rec)
         b = min(rows, a + CLOSE_BATCH_ROWS)
-        log.send(truth["q"][a:b], truth["qd"][a:b], truth["current"][a:b], truth["tau"][a:b])
+        sent.send(truth["q"][a:b], truth["qd"][a:b], truth["current"][a:b], truth["tau"][a:b])
     if bus_load_pct is not None:
-        log.send_bus_load(bus_load_pct)
-    log.finish()
+        sent.send_bus_load(bus_load_pct)
+    sent.finish()
 
 
 def write_emulator_recording(
