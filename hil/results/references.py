@@ -14,9 +14,7 @@ plots and recordings read that record and never need the law (nor rebuild it fro
 
 from __future__ import annotations
 
-import os
-import zipfile
-import zlib
+import io
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -26,6 +24,8 @@ import numpy as np
 
 from controllers.base import Controller, Regulating, TipPath, Tracking, wrap_angle
 from controllers.reference import StepReference
+from hil.results.background_writes import write_bytes_atomic
+from hil.results.rundir import load_npz
 from plant_emulator.mechanisms.base import FloatArray
 
 __all__ = ["TIP_PATH_SAMPLES", "LawReference", "StepLevels"]
@@ -190,20 +190,16 @@ class LawReference:
             v = getattr(self, f.name)
             if v is not None:
                 arrays[f.name] = np.asarray(v)
-        path = Path(path)
-        tmp = path.with_name(path.name + ".tmp")
-        with open(tmp, "wb") as out:
-            np.savez_compressed(out, **arrays)
-        os.replace(tmp, path)
+        buf = io.BytesIO()
+        np.savez_compressed(buf, **arrays)
+        write_bytes_atomic(Path(path), buf.getvalue())
 
     @classmethod
     def load(cls, path: Path) -> LawReference | None:
         """A record written by :meth:`save`, or None if the file is missing or unreadable (one
         cut short, as a run stopped by a second Ctrl-C can leave an older bench's)."""
-        try:  # the file opened here: np.load of a path leaves it open where the zip is broken
-            with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
-                data = dict(z)
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error):
+        data = load_npz(path)
+        if data is None:
             return None
         out: dict[str, Any] = {k: data.get(k) for k in (f.name for f in fields(cls))}
         out["name"] = str(out["name"])

@@ -55,8 +55,6 @@ import sys
 import threading
 import time
 import urllib.parse
-import zipfile
-import zlib
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -829,10 +827,7 @@ def write_emulator_recording(
     after the run, ``hil report`` where the file is missing (a ``hil run`` killed before it got
     there). Nothing is written where the emulator left no truth row. Returns what failed, said
     (None: written, or nothing to write); never raises for the run's report."""
-    try:
-        truth, _ = load_records(run_dir / TRUTH)
-    except (OSError, ValueError, EOFError, zlib.error, zipfile.BadZipFile) as err:
-        return f"emulator recording: truth unreadable: {type(err).__name__}: {err}"
+    truth, _ = load_records(run_dir / TRUTH)  # None where neither reads
     if truth is None or not len(truth.get("q", ())):
         return None
     period = variant.control.period_s

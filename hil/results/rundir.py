@@ -38,6 +38,7 @@ import threading
 import time
 import uuid
 import zipfile
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -425,11 +426,13 @@ def load_trace(path: Path) -> Trace | None:
 
 def load_npz(path: Path) -> dict[str, Any] | None:
     """Every array of an ``.npz`` file, read once (an ``NpzFile`` decompresses on every access),
-    or None if the file is missing or cannot be read."""
+    or None if the file is missing or cannot be read (one cut short: a full disk, a process
+    killed as it wrote). The file is opened here: ``np.load`` of a path leaves it open where the
+    zip is broken."""
     try:
-        with np.load(path, allow_pickle=False) as z:
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
             return dict(z)
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile):  # a file cut short: a full disk
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error):
         return None
 
 
