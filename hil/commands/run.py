@@ -417,18 +417,25 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.quiet and sys.stderr.isatty(),
         stalls=_stalls(variant, out),
     )
-    # while the run goes (this process only watches it): the report's modules load (and rerun,
-    # for the emulator's recording), so that the report is out sooner after the run ends, and a
-    # lockstep run's offline recording is written (its processes leave part of a CPU idle: a
-    # cycle is a ping-pong between two of them); in a thread of the lowest priority, which
-    # gives way to the run's processes
+    # beside the run (this process only watches it): the report's modules load (and rerun, for
+    # the emulator's recording), so that the report is out sooner after the run ends, and the
+    # offline recording is written; in a thread of the lowest priority, which gives way to the
+    # run's processes. Not during a polling lockstep loop: its two processes never sleep (they
+    # yield the CPU between polls), so no wake-up takes the CPU back from the thread, which then
+    # holds it to the scheduler's next tick (milliseconds) whenever they yield to it: a motor
+    # step loop ran at 2.5-4.5x real time beside it, 3.9-6.0x without it (three runs each, side
+    # by side, this 2-core VM). There it waits for the loop's end, and its work goes beside the
+    # children's records and shutdown.
     recording_errors: list[str] = []
     modules = ["hil.results.plots" if args.plots != "none" else "hil.results.report"]
     if rid is not None and not plan.emulator_records:
         modules.append("hil.results.rerun_recording")
+    polling = args.mode == "lockstep" and args.poll_us > 0
+    beside: dict[str, float] = {}
     warm = threading.Thread(
         target=_meanwhile,
         args=(modules, record_offline, recording_errors),
+        kwargs={"after": sup.loop_over if polling else None, "timeline": beside},
         daemon=True,
     )
     from hil.processes.clock import process_settings
@@ -451,6 +458,7 @@ def run(args: argparse.Namespace) -> int:
         if warm.ident is None:  # the children did not all start: the thread's work is still due
             warm.start()
         warm.join()
+        _add_to_run_json(out / RUN_JSON, timeline=beside)
         phases = {}
         if variant.faults and not args.no_reference and not sup.signals:
             t_reference = time.monotonic()
@@ -664,26 +672,41 @@ def _prepare_out(out: Path, *, overwrite: bool) -> None:
     out.mkdir(parents=True, exist_ok=True)
 
 
-def _add_to_run_json(path: Path, **fields: object) -> None:
-    """``fields`` into the run.json the supervisor wrote (left as it is where it does not read
-    or cannot be written: a full disk)."""
+def _add_to_run_json(
+    path: Path, *, timeline: dict[str, float] | None = None, **fields: object
+) -> None:
+    """``fields`` into the run.json the supervisor wrote, and ``timeline``'s events into its
+    ``timeline`` (left as it is where it does not read or cannot be written: a full disk)."""
     from hil.results.rundir import load_json, write_json_atomic
 
     described = load_json(path)
     if isinstance(described, dict):
+        if timeline:
+            before = described.get("timeline")
+            fields["timeline"] = {**(before if isinstance(before, dict) else {}), **timeline}
         with contextlib.suppress(OSError):
             write_json_atomic(path, {**described, **fields})
 
 
 def _meanwhile(
-    modules: Sequence[str], record_offline: Callable[[], None] | None, errors: list[str]
+    modules: Sequence[str],
+    record_offline: Callable[[], None] | None,
+    errors: list[str],
+    *,
+    after: threading.Event | None = None,
+    timeline: dict[str, float] | None = None,
 ) -> None:
-    """What ``hil run`` does while its processes run: load ``modules`` (the report's, rerun's
-    glue), then write the offline recording (``record_offline``); at the lowest priority
-    (``nice`` 19 for this thread alone: Linux keeps a nice value per thread). What fails of the
-    recording goes to ``errors``, said in the report."""
+    """What ``hil run`` does beside its processes: once ``after`` is set (where given: the end
+    of a polling lockstep loop), load ``modules`` (the report's, rerun's glue), then write the
+    offline recording (``record_offline``); at the lowest priority (``nice`` 19 for this thread
+    alone: Linux keeps a nice value per thread). When it began goes into ``timeline`` (Unix
+    time, ``beside_work``), what fails of the recording to ``errors``, said in the report."""
     with contextlib.suppress(OSError, AttributeError):
         os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
+    if after is not None:
+        after.wait()
+    if timeline is not None:
+        timeline["beside_work"] = time.time()
     for module in modules:
         importlib.import_module(module)
     if record_offline is not None:

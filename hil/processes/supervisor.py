@@ -528,7 +528,8 @@ class Supervisor:
 
     Attributes after :meth:`run`: ``failure`` (None, or a sentence naming what failed),
     ``exit_codes`` (role -> status) and ``timeline`` (event -> Unix time: ``started``,
-    ``recorder_ready``, ``emulator_ready``, ``controller_started``, ``controller_exited``,
+    ``recorder_ready``, ``emulator_ready``, ``controller_started``, ``loop_over`` (the
+    controller's progress file said every planned cycle done), ``controller_exited``,
     ``stopped``; those the run reached), written into run.json too, with ``started_as`` (role
     -> ``fork`` or ``spawn``, :meth:`Child.start`).
     """
@@ -570,6 +571,9 @@ class Supervisor:
         self.signals: list[str] = []
         #: the controller's stalls on purpose (a fault plan's ``stall``): not a hang
         self.stalls = stalls
+        #: set once the controller's loop is over (its progress file says every planned cycle
+        #: is done), or the run is (whatever ended it)
+        self.loop_over = threading.Event()
 
     def interrupt(self, signum: int) -> None:
         """A signal to the supervisor (``hil run`` routes SIGINT, SIGTERM and SIGHUP here, from
@@ -661,6 +665,7 @@ class Supervisor:
         except OSError as err:  # a child that cannot be started (a full disk: its log)
             self.failure = f"{type(err).__name__}: {err}"
         finally:
+            self.loop_over.set()
             if self.stalls is not None:
                 self.stalls.close()
             self._shutdown()
@@ -721,6 +726,9 @@ class Supervisor:
             now = time.monotonic()
             if p is not None:
                 self.planned_cycles = p[1]
+                if p[0] >= p[1] and not self.loop_over.is_set():
+                    self._mark("loop_over")
+                    self.loop_over.set()
             if (
                 p is not None
                 and p[0] >= p[1]

@@ -135,6 +135,20 @@ def test_lockstep_runs_the_emulator_and_the_controller_on_a_cpu_each(motor_locks
     assert procs["supervisor"]["affinity"] == allowed
 
 
+def test_nothing_runs_beside_a_polling_lockstep_loop(motor_lockstep: Any) -> None:
+    """``hil run``'s work beside its processes (the report's modules, the offline recording)
+    waits for the end of a polling lockstep loop (the supervisor's ``loop_over``: the
+    controller's progress file says every planned cycle done), by the controller's own clock,
+    and is done before the report (the plots are drawn, the offline recording is there)."""
+    _, report, out = motor_lockstep
+    timeline = json.loads((out / "run.json").read_text())["timeline"]
+    control = json.loads((out / "control.json").read_text())
+    loop_end = control["loop_started_at"] + control["loop_wall_s"]
+    assert loop_end <= timeline["loop_over"] <= timeline["beside_work"], (timeline, loop_end)
+    assert (out / "offline.rrd").stat().st_size > 0
+    assert report["plots"], report.get("not_written")
+
+
 def test_the_lockstep_controller_loops_with_its_start_up_frozen(motor_lockstep: Any) -> None:
     """The collector stays on in lockstep, with the objects of start-up out of its sight (a full
     collection of them held a loop for ~100 ms); realtime disables it (the test above)."""
@@ -358,9 +372,22 @@ def test_what_runs_beside_the_processes_gives_way_and_says_what_failed() -> None
         raise OSError(28, "No space left on device")
 
     errors: list[str] = []
-    t = threading.Thread(target=_meanwhile, args=(["json"], record, errors))
+    after = threading.Event()
+    timeline: dict[str, float] = {}
+    t = threading.Thread(
+        target=_meanwhile,
+        args=(["json"], record, errors),
+        kwargs={"after": after, "timeline": timeline},
+    )
     t.start()
+    t.join(0.2)
+    assert t.is_alive()  # it waits for the loop's end
+    assert not seen
+    assert not timeline
+    set_at = time.time()
+    after.set()
     t.join()
+    assert timeline["beside_work"] >= set_at
     assert seen["nice"] == 19
     assert errors == ["offline recording: OSError: [Errno 28] No space left on device"]
     assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) != 19  # this thread not
