@@ -74,7 +74,7 @@ from drives.cia402 import (
     SW_WARNING,
     Cia402State,
     OperationMode,
-    settle,
+    settled,
 )
 from drives.device._store import Key, Value
 from drives.device.node import CanopenNode
@@ -293,14 +293,9 @@ class Cia402Drive(CanopenNode):
         stop_expired = self._stop_since is not None and now - self._stop_since >= self._stop_timeout
         standstill = abs(v[(0x606C, 0)]) <= v[(0x606F, 0)] or stop_expired
         old = self._state
-        new = settle(
-            old,
-            cw,
-            previous_controlword=self._prev_cw,
-            fault=self._fault_present(),
-            standstill=standstill,
-            quick_stop_option=v[(0x605A, 0)],
-            fault_reaction_option=v[(0x605E, 0)],
+        qs_option, fault_option = v[(0x605A, 0)], v[(0x605E, 0)]
+        new = settled(
+            old, cw, self._prev_cw, self._fault_present(), standstill, qs_option, fault_option
         )
         self._prev_cw = cw
         if old is S.FAULT and new is not S.FAULT:  # 15: fault reset accepted

@@ -226,8 +226,8 @@ class _LoopState:
     spans: list[int]
     #: each drive's zero offset in increments (the bus file's, joint angle at position 0)
     zero: list[float]
-    #: joint N·m per per mille of each drive, its 0x6072 (per mille)
-    nm_pm: FloatArray
+    #: joint N·m per per mille of each drive (as Python floats), its 0x6072 (per mille)
+    nm_pm: list[float]
     limits: list[int]
     enable_cw: int
     # the sample
@@ -623,7 +623,7 @@ class ControllerProcess:
             pas=pas,
             spans=[span for _, span in self.encoder_units],
             zero=[self.plan.zero_offset(k) / res[j] for k, j in enumerate(act)],
-            nm_pm=nm_pm,
+            nm_pm=nm_pm.tolist(),
             limits=[s.max_torque_permille for s in self.scaling],
             enable_cw=COMMAND_CONTROLWORD[Command.ENABLE_OPERATION],
             counts=np.zeros(n),
@@ -823,7 +823,14 @@ class ControllerProcess:
         rated torque and clamped to its 0x6072; returns when the last was sent (monotonic s).
         ``then_sync`` (lockstep): cycle ``k + 1``'s SYNC (and the master's heartbeat, where it
         goes with it) right after them, in the same burst (``s.synced``)."""
-        torque, nm_pm, limits, permille = out.torque, s.nm_pm, s.limits, s.permille
+        # as Python floats: the same IEEE quotient and the same rounding (half to even) as on
+        # numpy scalars, at a fifth of the cost (3.0 -> 0.6 us for three drives, timeit)
+        torque, nm_pm, limits, permille = (
+            np.asarray(out.torque, dtype=float).tolist(),
+            s.nm_pm,
+            s.limits,
+            s.permille,
+        )
         for i in range(len(permille)):
             try:  # no check per drive per cycle: round() itself refuses NaN and inf
                 pm = round(torque[i] / nm_pm[i])
