@@ -20,6 +20,7 @@ from drives.cia402 import (
     decode_command,
     next_state,
     settle,
+    settled,
     state_from_statusword,
     supported_modes,
 )
@@ -110,6 +111,35 @@ def test_settle_processes_switch_on_and_enable_at_once() -> None:
     assert settle(S.SWITCH_ON_DISABLED, 0x0F) is S.SWITCH_ON_DISABLED  # needs shutdown first
     # the edge counts once: FAULT -> SWITCH ON DISABLED, not further
     assert settle(S.FAULT, 0x86, previous_controlword=0) is S.SWITCH_ON_DISABLED
+
+
+def test_settled_is_settle_memoised() -> None:
+    """The drive's SYNC calls the memoised twin: every state, controlword edge, fault, standstill
+    and option gives what settle() gives, the second time from the cache."""
+    settled.cache_clear()
+    cases = [
+        (state, cw, prev, fault, still, qs, fr)
+        for state in S
+        for cw in (0x00, 0x06, 0x07, 0x0F, 0x02, 0x80, 0x8F, 0x10F)
+        for prev in (0x00, 0x80)
+        for fault in (False, True)
+        for still in (False, True)
+        for qs, fr in ((0, 0), (2, 2), (6, 1))
+    ]
+    for _ in range(2):
+        for state, cw, prev, fault, still, qs, fr in cases:
+            want = settle(
+                state,
+                cw,
+                previous_controlword=prev,
+                fault=fault,
+                standstill=still,
+                quick_stop_option=qs,
+                fault_reaction_option=fr,
+            )
+            assert settled(state, cw, prev, fault, still, qs, fr) is want
+    info = settled.cache_info()
+    assert info.hits == info.misses == len(cases)
 
 
 COMMANDABLE = [
