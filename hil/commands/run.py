@@ -244,8 +244,12 @@ class RunPlan:
                 *("--ready-file", str(out / ready_file("recorder"))),
                 # the recorder must not take the CPU from the emulator and the controller: in
                 # realtime (they are SCHED_FIFO) it runs at SCHED_IDLE; in lockstep (they poll
-                # the bus, the cores are busy) at nice 10, as idle it would starve
-                *(("--idle",) if self.mode == "realtime" else ("--nice", "10")),
+                # the bus, the cores are busy) at the normal nice 0, giving the CPU back after
+                # each frame: as idle it would starve, and at nice 10 it logged 6,000-7,700
+                # frames/s during a 20 s gymnast loop whose bus carried 33,000 (20,000-24,000
+                # at nice 0, the loop 3 % slower; three runs each, this 2-core VM), so that a
+                # long run filled its socket
+                *(("--idle",) if self.mode == "realtime" else ()),
                 *("--process-file", str(out / process_file("recorder"))),
             ],
             out / process_log("recorder"),
@@ -423,9 +427,9 @@ def run(args: argparse.Namespace) -> int:
     # run's processes. Not during a polling lockstep loop: its two processes never sleep (they
     # yield the CPU between polls), so no wake-up takes the CPU back from the thread, which then
     # holds it to the scheduler's next tick (milliseconds) whenever they yield to it: a motor
-    # step loop ran at 2.5-4.5x real time beside it, 3.9-6.0x without it (three runs each, side
-    # by side, this 2-core VM). There it waits for the loop's end, and its work goes beside the
-    # children's records and shutdown.
+    # step loop ran at 4.8-5.3x real time beside it, at 5.9-8.3x with the thread waiting (four
+    # runs each, alternating, this 2-core VM). There it waits for the loop's end, and its work
+    # goes beside the children's records and shutdown.
     recording_errors: list[str] = []
     modules = ["hil.results.plots" if args.plots != "none" else "hil.results.report"]
     if rid is not None and not plan.emulator_records:
@@ -435,7 +439,11 @@ def run(args: argparse.Namespace) -> int:
     warm = threading.Thread(
         target=_meanwhile,
         args=(modules, record_offline, recording_errors),
-        kwargs={"after": sup.loop_over if polling else None, "timeline": beside},
+        kwargs={
+            "after": sup.loop_over if polling else None,
+            "timeline": beside,
+            "hurried": lambda: sup.hurried,
+        },
         daemon=True,
     )
     from hil.processes.clock import process_settings
@@ -695,11 +703,13 @@ def _meanwhile(
     *,
     after: threading.Event | None = None,
     timeline: dict[str, float] | None = None,
+    hurried: Callable[[], bool] | None = None,
 ) -> None:
     """What ``hil run`` does beside its processes: once ``after`` is set (where given: the end
     of a polling lockstep loop), load ``modules`` (the report's, rerun's glue), then write the
     offline recording (``record_offline``); at the lowest priority (``nice`` 19 for this thread
-    alone: Linux keeps a nice value per thread). When it began goes into ``timeline`` (Unix
+    alone: Linux keeps a nice value per thread); not the recording once ``hurried()`` (a
+    second signal: the report is wanted at once). When it began goes into ``timeline`` (Unix
     time, ``beside_work``), what fails of the recording to ``errors``, said in the report."""
     with contextlib.suppress(OSError, AttributeError):
         os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
@@ -709,7 +719,9 @@ def _meanwhile(
         timeline["beside_work"] = time.time()
     for module in modules:
         importlib.import_module(module)
-    if record_offline is not None:
+    if record_offline is not None and hurried is not None and hurried():
+        errors.append("offline recording: not written (a second signal)")
+    elif record_offline is not None:
         try:
             record_offline()
         except Exception as err:  # a full disk, a viewer gone: the run's report still comes

@@ -119,17 +119,13 @@ from hil.results.rundir import (
     rows_path,
     save_records,
 )
-from hil.transport.bus import LOCKSTEP_POLL_US, recv_polling, send_burst
+from hil.transport.bus import LOCKSTEP_POLL_US, WALL_CLOCK_BUSES, recv_polling, send_burst
 from hil.transport.end_of_cycle import is_end_of_cycle, late_count
 from plant_emulator.build import build_plant
 from plant_emulator.mechanisms.base import FloatArray
 from plant_emulator.plant import CoupledPlant
 
 __all__ = ["ControllerProcess"]
-
-#: python-can buses whose receive timestamps are the host's wall clock (``time.time()``): on them
-#: a frame sent before a SYNC is told by its stamp
-WALL_CLOCK_BUSES = frozenset({"LoopbackBus", "SocketcanBus", "VirtualBus"})
 
 log = logging.getLogger("hil.control")
 
@@ -610,7 +606,8 @@ class ControllerProcess:
             cycle=cycle,
             clock=clock,
             realtime=realtime,
-            wall_stamps=type(self.bus).__name__ in WALL_CLOCK_BUSES,
+            wall_stamps=type(self.bus).__name__ in WALL_CLOCK_BUSES,  # a frame sent before a SYNC
+            # is told by its stamp
             # a TPDO's wait: a deadline inside the period (realtime), or the watchdog (lockstep)
             window=self.tpdo_deadline * self.period if realtime else self.watchdog_s,
             hb_every=hb_every,
@@ -834,7 +831,8 @@ class ControllerProcess:
         for i in range(len(permille)):
             try:  # no check per drive per cycle: round() itself refuses NaN and inf
                 pm = round(torque[i] / nm_pm[i])
-            except (ValueError, OverflowError):  # the finally of run() stops the drives
+            except (ValueError, OverflowError, ZeroDivisionError):  # run()'s finally stops
+                # the drives (a zero N·m per per mille: numpy gave inf, which round() refused)
                 raise ControlError(
                     f"cycle {self.cycles_done}: the law's torque command for drive "
                     f"{self.ids.drives[i]} is {torque[i]} (not finite): the loop diverged"

@@ -37,6 +37,7 @@ not written, nor counted.
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import threading
 import time
@@ -49,7 +50,7 @@ import can
 from hil.core.errors import BusError, ConfigError
 from hil.results.frames_log import LOG_SUFFIXES, RecorderSummary, open_writer
 from hil.results.rundir import sidecar_path, write_json_atomic
-from hil.transport.bus import BusSpec, bus_kernel_drops, open_bus
+from hil.transport.bus import WALL_CLOCK_BUSES, BusSpec, bus_kernel_drops, open_bus
 from hil.transport.end_of_cycle import is_end_of_cycle
 from hil.transport.loopback import LoopbackBus
 
@@ -60,10 +61,12 @@ _SIDECAR_EVERY = 1.0
 POLL_S = 0.004
 #: the recorder's socket receive buffer (bytes; the kernel doubles it, a loopback datagram
 #: takes about 1.3 KB of it: some 100,000 frames). The recorder may fall seconds behind the bus
-#: on a loaded machine (nice 10 beside two processes that poll the bus) and catch up; with the
+#: on a loaded machine (beside two processes that poll the bus) and catch up; with the
 #: 8 MiB of the other bus objects a 10 s gymnast run beside another run lost 17,407 frames here.
 RECORDER_RECEIVE_BUFFER = 64 * 1024 * 1024
-_DRAIN_LIMIT = 0.5
+#: the longest drain after the stop (s): the frames still queued then are not read, and the
+#: summary says the log is not complete (a supervisor gives the recorder longer to stop)
+_DRAIN_LIMIT = 30.0
 
 
 def record(
@@ -179,10 +182,19 @@ def record(
         next_flush = time.monotonic() + flush_interval
         next_sidecar = time.monotonic() + _SIDECAR_EVERY
         pending = False
+        # at the stop: every frame queued is read (all that came before it), to the first one
+        # the kernel stamped after it (another tool may go on sending) or an empty socket, for
+        # at most _DRAIN_LIMIT. A recorder behind the bus (a loaded machine) has a backlog of
+        # seconds to drain: a drain cut at 0.5 s left frames of a 20 s gymnast run unread, and
+        # the log passed for complete
         drain_until: float | None = None
+        drain_wall = math.inf  # a bus that stamps on its own clock: to the empty socket
+        cut_short = False
         while True:
             if drain_until is None and stop.is_set():
                 drain_until = time.monotonic() + _DRAIN_LIMIT
+                if type(bus).__name__ in WALL_CLOCK_BUSES:
+                    drain_wall = time.time()
             msg = bus.recv(0.0)
             if msg is None and drain_until is None:
                 # Empty: sleep instead of blocking on the socket, so the recorder wakes a few
@@ -194,6 +206,8 @@ def record(
                 msg = bus.recv(0.0)
             if msg is not None and is_end_of_cycle(msg):
                 continue  # lockstep's end of a SYNC's burst: not drive traffic, not in the log
+            if msg is not None and drain_until is not None and msg.timestamp > drain_wall:
+                break  # came after the stop: the run's frames are all read
             if msg is not None:
                 # and the CPU back after each frame: in lockstep the two processes of the cycle
                 # poll the bus on both cores, so the recorder runs when one of them yields, and
@@ -212,6 +226,7 @@ def record(
                 break
             now = time.monotonic()
             if drain_until is not None and now >= drain_until:
+                cut_short = bus.recv(0.0) is not None
                 break
             if pending and now >= next_flush:
                 writer.flush()
@@ -220,7 +235,9 @@ def record(
             if now >= next_sidecar:
                 write_json_atomic(side, current(False).to_dict())
                 next_sidecar = now + _SIDECAR_EVERY
-        stopped = True
+        stopped = not cut_short
+        if cut_short:
+            error = f"stopped with frames still queued after a drain of {_DRAIN_LIMIT:g} s"
     except can.CanError as err:
         error = f"bus {spec} failed while recording: {err}"
         raise BusError(error) from err

@@ -194,7 +194,8 @@ def build_report(
     recorder = load_json(sidecar_path(run_dir / FRAMES_LOG))
     if recorder:
         report["recorder"] = {
-            k: recorder.get(k) for k in ("frames", "kernel_drops", "sequence_gaps", "complete")
+            k: recorder.get(k)
+            for k in ("frames", "kernel_drops", "sequence_gaps", "complete", "error")
         }
     failures += _drive_events(
         report,
@@ -481,23 +482,31 @@ def _drives_operational(
 def _frames_log_complete(report: dict[str, Any]) -> dict[str, Any] | None:
     """The verdict of every run with a recorder: its log holds every frame the bus carried (no
     frame dropped by the recorder's socket, no gap in the loopback transport's sequence
-    numbers); None where no recorder ran (a controller alone without ``--frames``)."""
+    numbers, the recorder finished its log: its summary says ``complete``); None where no
+    recorder ran (a controller alone without ``--frames``)."""
     rec = report.get("recorder")
     if not rec:
         return None
     lost = frames_lost(rec.get("kernel_drops"), rec.get("sequence_gaps"))
+    finished = rec.get("complete") is not False
     v: dict[str, Any] = {
         "target": "frames_log_complete",
         "what": "frames the recorder lost",
         "limit": 0,
         "value": lost,
-        "pass": lost == 0,
+        "pass": lost == 0 and finished,
     }
-    if lost:
+    if not finished:
+        v["reason"] = (
+            "the recorder did not finish its log ("
+            + (rec.get("error") or "killed, or stopped before its end")
+            + "): frames after its last flush may be missing"
+        )
+    elif lost:
         v["reason"] = (
             f"the recorder fell behind the bus and its socket dropped {lost} frames: the frames "
-            "log is incomplete (a loaded machine: the recorder runs at nice 10 in lockstep, "
-            "SCHED_IDLE in realtime)"
+            "log is incomplete (a loaded machine: the recorder gives the CPU back after each "
+            "frame in lockstep, runs at SCHED_IDLE in realtime)"
         )
     return v
 

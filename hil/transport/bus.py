@@ -44,6 +44,7 @@ __all__ = [
     "DEFAULT_LOOPBACK",
     "HIL_VCAN_HINT",
     "VCAN_HINT",
+    "WALL_CLOCK_BUSES",
     "BusSpec",
     "TransportStatus",
     "available_transports",
@@ -368,6 +369,9 @@ def available_transports() -> list[TransportStatus]:
     """SocketCAN and loopback: available or not on this machine, and why (probes both)."""
     return [_socketcan_status(), _loopback_status()]
 
+
+#: python-can buses whose receive timestamps are the host's wall clock (``time.time()``)
+WALL_CLOCK_BUSES = frozenset({"LoopbackBus", "SocketcanBus", "VirtualBus"})
 
 #: Lockstep's default polling time before a wait sleeps, µs (see :func:`recv_polling`).
 LOCKSTEP_POLL_US = 1000.0

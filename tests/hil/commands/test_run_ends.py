@@ -165,13 +165,14 @@ def test_sigterm_and_sighup_stop_the_run_with_a_report(tmp_path: Path, sig: int)
     assert report["exit_codes"] == {"controller": 0, "emulator": 0, "recorder": 0}
     assert (out / "report.md").exists()
     # every process said how the OS scheduled it; the recorder yields the CPU to the others (in
-    # lockstep at nice 10: SCHED_IDLE would starve it while the other two poll the bus)
+    # lockstep yielding after each frame at nice 0: SCHED_IDLE would starve it while the other
+    # two poll the bus)
     procs = report["processes"]
     assert set(procs) == {"supervisor", "recorder", "emulator", "controller"}
     for info in procs.values():
         assert {"pid", "policy", "priority", "nice", "affinity"} <= set(info)
     assert procs["recorder"]["policy"] == "other"
-    assert procs["recorder"]["nice"] == 10
+    assert procs["recorder"]["nice"] == 0
     assert procs["controller"]["pid"] in children
 
 

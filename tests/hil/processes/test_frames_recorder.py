@@ -177,6 +177,38 @@ def test_sigkilled_recorder_leaves_a_readable_log(tmp_path: Path, suffix: str) -
     assert summary["complete"] is False
 
 
+def test_a_recorder_behind_the_bus_logs_its_whole_backlog_at_the_stop(tmp_path: Path) -> None:
+    """A recorder that fell seconds behind the bus (stopped here with SIGSTOP, as a loaded
+    machine starves it) and is stopped at once after it is continued still reads every frame
+    queued in its socket before it ends: all of them in the log, in order, the summary complete
+    with nothing lost (a drain cut at 0.5 s left such a backlog unread, the log said complete)."""
+    spec = fresh_spec()
+    log, ready = tmp_path / "frames.blf", tmp_path / "ready.json"
+    proc = start_recorder(spec, log, ready)
+    n_bursts, per_burst = 25_000, 8  # 200,000 frames: seconds of draining on a 2-core VM
+    try:
+        proc.send_signal(signal.SIGSTOP)
+        with open_bus(spec) as bus:
+            assert isinstance(bus, LoopbackBus)
+            for b in range(n_bursts):
+                bus.send_many([numbered(b * per_burst + i) for i in range(per_burst)])
+        proc.send_signal(signal.SIGCONT)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, err
+    summary = json.loads(sidecar_path(log).read_text())
+    assert summary["complete"] is True, summary
+    assert summary["lost"] == 0, summary
+    assert summary["frames"] == n_bursts * per_burst
+    with can.LogReader(str(log)) as reader:
+        numbers = [int.from_bytes(m.data, "big") for m in reader]
+    assert numbers == list(range(n_bursts * per_burst))
+
+
 def test_record_in_a_thread_counts_what_it_could_not_keep(tmp_path: Path) -> None:
     spec = fresh_spec()
     log, ready = tmp_path / "drops.blf", tmp_path / "ready.json"
