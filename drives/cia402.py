@@ -393,7 +393,7 @@ def settle(
     return state
 
 
-@functools.lru_cache(maxsize=4096)
+@functools.lru_cache(maxsize=4096, typed=True)  # typed: a state and its int are two keys
 def settled(
     state: Cia402State,
     controlword: int,

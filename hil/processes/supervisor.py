@@ -711,6 +711,7 @@ class Supervisor:
                     return
             rc = self.controller.returncode
             if rc is not None:
+                self._loop_done(self._progress())  # its last progress, should this look miss it
                 self._mark("controller_exited")
                 if rc != 0:
                     self.failure = f"controller exited with status {rc}:\n{self.controller.tail()}"
@@ -726,9 +727,7 @@ class Supervisor:
             now = time.monotonic()
             if p is not None:
                 self.planned_cycles = p[1]
-                if p[0] >= p[1] and not self.loop_over.is_set():
-                    self._mark("loop_over")
-                    self.loop_over.set()
+                self._loop_done(p)
             if (
                 p is not None
                 and p[0] >= p[1]
@@ -750,6 +749,13 @@ class Supervisor:
                 )
                 return
             time.sleep(0.05)
+
+    def _loop_done(self, progress: tuple[int, int] | None) -> None:
+        """Mark ``loop_over`` (and set :attr:`loop_over`) once ``progress`` says every planned
+        cycle is done."""
+        if progress is not None and progress[0] >= progress[1] and not self.loop_over.is_set():
+            self._mark("loop_over")
+            self.loop_over.set()
 
     def _records_s(self, base_s: float) -> float:
         """``base_s`` and the time the planned cycles' records may take to write."""

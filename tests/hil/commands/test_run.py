@@ -378,16 +378,29 @@ def test_what_runs_beside_the_processes_gives_way_and_says_what_failed() -> None
         target=_meanwhile,
         args=(["json"], record, errors),
         kwargs={"after": after, "timeline": timeline},
+        daemon=True,
     )
     t.start()
-    t.join(0.2)
-    assert t.is_alive()  # it waits for the loop's end
-    assert not seen
-    assert not timeline
-    set_at = time.time()
-    after.set()
+    try:
+        t.join(0.2)
+        assert t.is_alive()  # it waits for the loop's end
+        assert not seen
+        assert not timeline
+        set_at = time.time()
+    finally:
+        after.set()
     t.join()
     assert timeline["beside_work"] >= set_at
     assert seen["nice"] == 19
     assert errors == ["offline recording: OSError: [Errno 28] No space left on device"]
     assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) != 19  # this thread not
+    # after a second signal the recording is left out (the report is wanted at once), and said
+    seen.clear()
+    errors.clear()
+    t = threading.Thread(
+        target=_meanwhile, args=(["json"], record, errors), kwargs={"hurried": lambda: True}
+    )
+    t.start()
+    t.join(10)
+    assert not seen
+    assert errors == ["offline recording: not written (a second signal)"]
