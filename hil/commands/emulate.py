@@ -93,6 +93,13 @@ def register(sub: Any, name: str, help_text: str) -> None:
         help="apply no fault plan, not even the scenario's own (hil run's fault-free reference "
         "run)",
     )
+    p.add_argument(
+        "--pace-file",
+        type=Path,
+        metavar="PATH",
+        help="lockstep: wait before a SYNC while the recorder given the same file says it is "
+        "behind the bus (hil run does this in lockstep)",
+    )
     add_recording_arguments(p)
     p.set_defaults(func=run)
 
@@ -159,6 +166,14 @@ def run(args: argparse.Namespace) -> int:
         recording = _recording(args, scenario.name, variant, emu)
         if not wait_for_file(args.after, stop):  # stopped before it was let go: nothing ran
             return 0
+        if args.pace_file is not None and args.mode == "lockstep":
+            from hil.processes.pacing import PaceFlag
+
+            try:  # the recorder created it before it was ready
+                emu.pace = PaceFlag(args.pace_file, create=False)
+                log.info("paced by the recorder: %s", args.pace_file)
+            except OSError as err:
+                log.warning("not paced by the recorder: %s", err)
         try:
             emu.run(stop, on_ready=ready)
             if args.lost_master_s > 0:  # a clean stop: the drives' reaction to a lost master
@@ -185,6 +200,12 @@ def run(args: argparse.Namespace) -> int:
                 len(emu.truth),
                 100 * emu.physics_load,
             )
+            if emu.paced_syncs:
+                log.info(
+                    "waited %.3g s for the recorder (behind the bus) before %d SYNCs",
+                    emu.paced_s,
+                    emu.paced_syncs,
+                )
             if args.truth:
                 try:
                     emu.write_truth(args.truth)
@@ -198,6 +219,8 @@ def run(args: argparse.Namespace) -> int:
                             "cycles": emu.sync_count,
                             "mode": args.mode,
                             "physics_load": emu.physics_load,
+                            "recorder_wait_s": emu.paced_s,
+                            "recorder_waits": emu.paced_syncs,
                             "bitrate": args.bitrate,
                             "bits": [c.bits for c in loads],
                             "frames": [c.frames for c in loads],

@@ -53,6 +53,20 @@ def register(subparsers: Any, name: str, help_text: str) -> None:
         "--nice", type=int, default=0, metavar="N", help="run at this nice value (default 0)"
     )
     parser.add_argument(
+        "--receive-buffer",
+        type=int,
+        metavar="BYTES",
+        help="the socket receive buffer to ask for (default 64 MiB; the kernel doubles it): "
+        "how far the recorder may fall behind the bus before the kernel drops frames",
+    )
+    parser.add_argument(
+        "--pace-file",
+        type=Path,
+        metavar="PATH",
+        help="say in this file (one byte, mapped) when the recorder is behind the bus, so that "
+        "a lockstep emulator given the same file waits for it (hil run does this in lockstep)",
+    )
+    parser.add_argument(
         "--process-file",
         type=Path,
         metavar="PATH",
@@ -96,6 +110,8 @@ def run(args: argparse.Namespace) -> int:
             ready_file=args.ready_file,
             flush_interval=args.flush_interval,
             on_ready=on_ready,
+            receive_buffer=args.receive_buffer,
+            pace_file=args.pace_file,
         )
     finally:
         stop.set()

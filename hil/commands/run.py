@@ -37,6 +37,7 @@ from hil.processes.supervisor import Child
 from hil.results.rundir import (
     CONTROL,
     FRAMES_LOG,
+    PACE_FILE,
     PROGRESS,
     TRUTH,
     process_file,
@@ -184,6 +185,11 @@ class RunPlan:
         for its nodes), where the controller loads rerun beside the emulator's start-up."""
         return self.recording_id is not None and self.viewer_url is not None
 
+    def pace_args(self) -> list[str]:
+        """Lockstep: ``--pace-file RUN_DIR/.recorder.pace`` for the recorder and the emulator,
+        which waits for a recorder behind the bus (:mod:`hil.processes.pacing`)."""
+        return ["--pace-file", str(self.out / PACE_FILE)] if self.mode == "lockstep" else []
+
     def recording_args(self, role: str) -> list[str]:
         """``--rrd RUN_DIR/<role>.rrd --recording-id ID [--viewer URL]``, or nothing (no
         recording; the emulator's without a viewer: :attr:`emulator_records`)."""
@@ -250,6 +256,7 @@ class RunPlan:
                 # at nice 0, the loop 3 % slower; three runs each, this 2-core VM), so that a
                 # long run filled its socket
                 *(("--idle",) if self.mode == "realtime" else ()),
+                *self.pace_args(),
                 *("--process-file", str(out / process_file("recorder"))),
             ],
             out / process_log("recorder"),
@@ -270,6 +277,7 @@ class RunPlan:
                 *("--after", str(out / ready_file("recorder"))),
                 *(("--faults", str(self.faults)) if self.faults is not None else ()),
                 *(("--no-faults",) if self.no_faults else ()),
+                *self.pace_args(),
                 *self.recording_args("emulator"),
             ],
             out / process_log("emulator"),
@@ -463,6 +471,7 @@ def run(args: argparse.Namespace) -> int:
         # the thread starts once the children are (a child forked beside a thread could
         # inherit a lock it holds)
         sup.run(started=warm.start)
+        (out / PACE_FILE).unlink(missing_ok=True)
         if warm.ident is None:  # the children did not all start: the thread's work is still due
             warm.start()
         warm.join()
@@ -623,6 +632,7 @@ def _reference_run(
     )
     active.append(sup)
     sup.run()
+    (out / PACE_FILE).unlink(missing_ok=True)
     build_report(
         out,
         scenario,

@@ -106,6 +106,7 @@ from hil.processes.clock import (
 from hil.processes.drive_data import ENCODER_RANGE_REVS, drive_parameters, encoder_parameters
 from hil.processes.faults import FaultInjector, frame_class
 from hil.processes.lockstep_wire import LockstepWire
+from hil.processes.pacing import PaceFlag
 from hil.results.fault_log import write_fault_log
 from hil.results.rundir import CompactedRows, RowsWriter, rows_path, save_records
 from hil.transport.bus import LOCKSTEP_POLL_US, recv_polling, send_burst
@@ -328,6 +329,11 @@ class Emulator:
         self._tau = np.zeros(len(self.plant.drives))
         self._tau_list: list[float] = self._tau.tolist()
         self.pipeline = True
+        #: lockstep: the recorder's flag (:mod:`hil.processes.pacing`): while it says the
+        #: recorder is behind the bus, a SYNC waits for it; how long in all, before how many
+        self.pace: PaceFlag | None = None
+        self.paced_s = 0.0
+        self.paced_syncs = 0
         if not (isinstance(poll_us, (int, float)) and 0 <= poll_us <= 1e6):
             raise ConfigError(f"poll_us (={poll_us!r}) must be in [0, 1e6] µs")
         #: lockstep: poll for the master's next frame before sleeping
@@ -750,6 +756,11 @@ class Emulator:
         }
 
     def _on_sync(self, msg: can.Message) -> None:
+        if self.pace is not None and self.mode == "lockstep":  # before simulated time moves
+            waited = self.pace.wait()
+            if waited:
+                self.paced_s += waited
+                self.paced_syncs += 1
         if not sync_accepted(msg.data):  # the nodes reject it (EMCY 0x8240): time stands still
             self._cycle_frames.append((msg.arbitration_id, bytes(msg.data), msg.is_extended_id))
             for node in self.nodes:

@@ -48,15 +48,18 @@ from pathlib import Path
 import can
 
 from hil.core.errors import BusError, ConfigError
+from hil.processes.pacing import PaceFlag, behind
 from hil.results.frames_log import LOG_SUFFIXES, RecorderSummary, open_writer
 from hil.results.rundir import sidecar_path, write_json_atomic
-from hil.transport.bus import WALL_CLOCK_BUSES, BusSpec, bus_kernel_drops, open_bus
+from hil.transport.bus import WALL_CLOCK_BUSES, BusSpec, bus_backlog, bus_kernel_drops, open_bus
 from hil.transport.end_of_cycle import is_end_of_cycle
 from hil.transport.loopback import LoopbackBus
 
 __all__ = ["record"]
 
 _SIDECAR_EVERY = 1.0
+#: how often the recorder looks at its socket's backlog for the pace flag (s)
+_PACE_EVERY = 0.005
 #: how long the recorder sleeps when the socket is empty (s)
 POLL_S = 0.004
 #: the recorder's socket receive buffer (bytes; the kernel doubles it, a loopback datagram
@@ -78,6 +81,7 @@ def record(
     flush_interval: float = 0.1,
     receive_buffer: int | None = None,
     on_ready: Callable[[], None] | None = None,
+    pace_file: Path | str | None = None,
 ) -> RecorderSummary:
     """Record every frame on ``spec`` into ``path`` until ``stop`` is set.
 
@@ -100,6 +104,9 @@ def record(
         Socket receive buffer to ask for, bytes (default :data:`RECORDER_RECEIVE_BUFFER`).
     on_ready : callable, optional
         Called once the bus is open (after ``ready_file`` is written).
+    pace_file : Path or str, optional
+        Created before ``ready_file``: the flag that says when the recorder is behind the bus
+        (:mod:`hil.processes.pacing`; a lockstep emulator waits for it then).
 
     Returns
     -------
@@ -166,6 +173,7 @@ def record(
 
     try:
         writer = open_writer(path)
+        pace = PaceFlag(Path(pace_file), create=True) if pace_file is not None else None
     except BaseException:
         bus.shutdown()
         raise
@@ -181,6 +189,7 @@ def record(
         poll_s = min(flush_interval, POLL_S)
         next_flush = time.monotonic() + flush_interval
         next_sidecar = time.monotonic() + _SIDECAR_EVERY
+        next_pace = 0.0
         pending = False
         # at the stop: every frame queued is read (all that came before it), to the first one
         # the kernel stamped after it (another tool may go on sending) or an empty socket, for
@@ -235,6 +244,11 @@ def record(
             if now >= next_sidecar:
                 write_json_atomic(side, current(False).to_dict())
                 next_sidecar = now + _SIDECAR_EVERY
+            if pace is not None and now >= next_pace:  # behind the bus, or caught up again
+                backlog = bus_backlog(bus)
+                if backlog is not None:
+                    pace.set(behind(*backlog, pace.said))
+                next_pace = now + _PACE_EVERY
         stopped = not cut_short
         if cut_short:
             error = f"stopped with frames still queued after a drain of {_DRAIN_LIMIT:g} s"
@@ -246,6 +260,9 @@ def record(
         with contextlib.suppress(Exception):
             writer.log_event(final.describe(), time.time())
         writer.stop()
+        if pace is not None:
+            pace.set(False)  # no emulator waits for a recorder that is gone
+            pace.close()
         bus.shutdown()
         write_json_atomic(side, final.to_dict())
     return final

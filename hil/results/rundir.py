@@ -57,6 +57,7 @@ __all__ = [
     "OFFLINE_REFERENCE",
     "OFFLINE_REPORT",
     "OFFLINE_TRACE",
+    "PACE_FILE",
     "PLOTS_DIR",
     "PROGRESS",
     "REPORT_JSON",
@@ -123,6 +124,9 @@ STALLS = "stalls.json"
 
 #: the controller's progress (``cycles_done cycles_planned``), for the supervisor
 PROGRESS = ".progress"
+#: lockstep: the recorder's flag that it is behind the bus, for the emulator
+#: (:mod:`hil.processes.pacing`)
+PACE_FILE = ".recorder.pace"
 
 
 #: what a bus run leaves in its directory (names and shell patterns of :func:`fnmatch.fnmatch`):
@@ -142,6 +146,7 @@ RUN_FILES = (
     "*.rrd",
     "*.log",
     ".progress*",
+    PACE_FILE,
     ".*.ready",
     "*.process.json",
     ".*.tmp",

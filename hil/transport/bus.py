@@ -36,6 +36,7 @@ from hil.transport.loopback import (
     DEFAULT_RECEIVE_BUFFER,
     LoopbackBus,
     channel_address,
+    read_socket_backlog,
     read_socket_drops,
     set_receive_buffer,
 )
@@ -48,6 +49,7 @@ __all__ = [
     "BusSpec",
     "TransportStatus",
     "available_transports",
+    "bus_backlog",
     "bus_kernel_drops",
     "default_bus_spec",
     "local_frames_are_rx",
@@ -266,6 +268,18 @@ def local_frames_are_rx(spec: BusSpec) -> bool:
     - any other interface: True (frames from the wire).
     """
     return spec.interface != "socketcan"
+
+
+def bus_backlog(bus: can.BusABC) -> tuple[int, int] | None:
+    """What waits in ``bus``'s socket to be read and what the socket may hold, bytes (the
+    kernel's accounting: :func:`~hil.transport.loopback.read_socket_backlog`), or None where
+    unknown (not a socket the kernel accounts)."""
+    if isinstance(bus, LoopbackBus):
+        return bus.backlog
+    sock = getattr(bus, "socket", None)
+    if isinstance(sock, socket.socket) and sock.fileno() >= 0:
+        return read_socket_backlog(sock)
+    return None
 
 
 def bus_kernel_drops(bus: can.BusABC) -> int | None:

@@ -93,6 +93,7 @@ __all__ = [
     "LoopbackStats",
     "channel_address",
     "open_loopback_socket",
+    "read_socket_backlog",
     "read_socket_drops",
     "set_receive_buffer",
 ]
@@ -196,6 +197,19 @@ def read_socket_drops(sock: socket.socket) -> int | None:
     if len(raw) < 4 * (_SK_MEMINFO_DROPS + 1):
         return None
     return int(struct.unpack_from("I", raw, 4 * _SK_MEMINFO_DROPS)[0])
+
+
+def read_socket_backlog(sock: socket.socket) -> tuple[int, int] | None:
+    """What waits in ``sock``'s receive queue and what it may hold, bytes (``SO_MEMINFO``: the
+    kernel's accounting of the queued buffers, not their payload), or None where unknown."""
+    try:
+        raw = sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, 4 * (_SK_MEMINFO_DROPS + 1))
+    except OSError:
+        return None
+    if len(raw) < 8:
+        return None
+    queued, capacity = struct.unpack_from("II", raw, 0)  # SK_MEMINFO_RMEM_ALLOC, _RCVBUF
+    return int(queued), int(capacity)
 
 
 def open_loopback_socket(address: ChannelAddress, receive_buffer: int) -> socket.socket:
@@ -617,6 +631,11 @@ class LoopbackBus(can.BusABC):
         return msg
 
     # -- bookkeeping --------------------------------------------------------------------------
+
+    @property
+    def backlog(self) -> tuple[int, int] | None:
+        """Bytes queued in this bus's socket and what it may hold (:func:`read_socket_backlog`)."""
+        return read_socket_backlog(self._socket) if self._socket.fileno() >= 0 else None
 
     @property
     def kernel_drops(self) -> int | None:

@@ -149,6 +149,30 @@ def test_nothing_runs_beside_a_polling_lockstep_loop(motor_lockstep: Any) -> Non
     assert report["plots"], report.get("not_written")
 
 
+def test_a_lockstep_run_paces_its_emulator_by_its_recorder(motor_lockstep: Any) -> None:
+    """In lockstep the recorder and the emulator share the recorder's pace flag
+    (hil.processes.pacing): the emulator opened it, says how long it waited for a recorder
+    behind the bus (the truth's sidecar), and the flag's file is gone after the run; a
+    realtime run has none."""
+    from hil.commands.run import RunPlan
+
+    _, _, out = motor_lockstep
+    assert "paced by the recorder" in (out / "emulator.log").read_text()
+    side = json.loads((out / "truth.npz.json").read_text())
+    assert side["recorder_wait_s"] >= 0.0
+    assert side["recorder_waits"] >= 0
+    assert not (out / ".recorder.pace").exists()
+    for mode, paced in (("lockstep", True), ("realtime", False)):
+        plan = RunPlan(SCENARIOS / "motor_step.toml", None, mode, "loopback:t", out)
+        recorder, emulator, _ = plan.children()
+        for child in (recorder, emulator):
+            assert ("--pace-file" in child.argv) is paced, (mode, child.argv)
+            if paced:
+                assert child.argv[child.argv.index("--pace-file") + 1] == str(
+                    out / ".recorder.pace"
+                )
+
+
 def test_the_lockstep_controller_loops_with_its_start_up_frozen(motor_lockstep: Any) -> None:
     """The collector stays on in lockstep, with the objects of start-up out of its sight (a full
     collection of them held a loop for ~100 ms); realtime disables it (the test above)."""
