@@ -12,15 +12,15 @@ from __future__ import annotations
 
 import statistics
 import timeit
-import uuid
 from pathlib import Path
 
 import can
 import numpy as np
 
-from drives.trace import parse_frame, sdo_download
+from drives.trace import parse_frame
 from hil.core.config import load_scenario
 from hil.processes.emulator import Emulator
+from hil.testing import released_lockstep_emulator
 from plant_emulator.build import build_plant, initial_state
 
 REPO = Path(__file__).resolve().parent.parent
@@ -48,16 +48,7 @@ def main() -> None:
         u = np.zeros(len(plant.drives))
         physics = median_s(lambda plant=plant, x0=x0, u=u, period=period: plant.step(x0, u, period))
 
-        channel = f"bench-{uuid.uuid4().hex}"
-        dev = can.Bus(interface="virtual", channel=channel)
-        master = can.Bus(interface="virtual", channel=channel)
-        emu = Emulator(variant, dev, "lockstep")
-        for node in emu.nodes:
-            node.tick(0.0)
-        for node_id in emu.ids.drives:  # enabled, OPERATIONAL: the plant is released
-            for index, value, size in ((0x6060, 10, 1), (0x6040, 6, 2), (0x6040, 15, 2)):
-                emu.serve(parse_frame(sdo_download(node_id, index, 0, value, size)))
-        emu.serve(parse_frame("000#0100"))
+        emu, master = released_lockstep_emulator(variant)  # the next SYNC releases the plant
         sync = parse_frame("080#")
 
         def cycle(
@@ -73,7 +64,7 @@ def main() -> None:
             f"{name:34} {physics * 1e6:13.0f} us {per_cycle * 1e6:9.0f} us "
             f"{per_cycle / period:13.0%}"
         )
-        dev.shutdown()
+        emu.bus.shutdown()
         master.shutdown()
 
 

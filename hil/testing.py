@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import can
 import canopen
 from canopen.profiles.p402 import BaseNode402
 
@@ -41,6 +42,7 @@ __all__ = [
     "boot",
     "eds_without",
     "needs_cpus",
+    "released_lockstep_emulator",
     "remote_node",
     "run_hil",
     "scaled",
@@ -201,6 +203,31 @@ def eds_without(kind: str, dest: Path, *indices: int) -> Path:
         text = re.sub(rf"\n\d+=0x{index:04X}\n", "\n", text)
     dest.write_text(text)
     return dest
+
+
+def released_lockstep_emulator(variant: Any) -> tuple[Any, can.BusABC]:
+    """A lockstep :class:`~hil.processes.emulator.Emulator` of ``variant`` on a fresh virtual
+    bus, its nodes booted, every drive in CST and OPERATION ENABLED and the nodes OPERATIONAL
+    (served the SDO writes and the NMT start a master would send: its next SYNC releases the
+    plant); and the master's side of the bus, emptied of the answers."""
+    import uuid
+
+    from drives.trace import parse_frame, sdo_download
+    from hil.processes.emulator import Emulator
+
+    channel = f"emu-{uuid.uuid4().hex}"
+    dev = can.Bus(interface="virtual", channel=channel)
+    master = can.Bus(interface="virtual", channel=channel)
+    emu = Emulator(variant, dev, "lockstep")
+    for node in emu.nodes:
+        node.tick(0.0)
+    for node_id in emu.ids.drives:
+        for index, value, size in ((0x6060, 10, 1), (0x6040, 6, 2), (0x6040, 15, 2)):
+            emu.serve(parse_frame(sdo_download(node_id, index, 0, value, size)))
+    emu.serve(parse_frame("000#0100"))
+    while master.recv(0.0) is not None:
+        pass
+    return emu, master
 
 
 def run_hil(

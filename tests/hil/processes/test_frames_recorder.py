@@ -34,6 +34,14 @@ def numbered(i: int) -> can.Message:
     return std(0x181, i.to_bytes(4, "big"))
 
 
+def send_bursts(spec: BusSpec, n_bursts: int, per_burst: int) -> None:
+    """``n_bursts`` datagrams of ``per_burst`` numbered frames each (:func:`numbered`, 0 on)."""
+    with open_bus(spec) as bus:
+        assert isinstance(bus, LoopbackBus)
+        for b in range(n_bursts):
+            bus.send_many([numbered(b * per_burst + i) for i in range(per_burst)])
+
+
 def wait_for(predicate: object, timeout: float, what: str) -> None:
     deadline = time.monotonic() + timeout
     while not predicate():  # type: ignore[operator]
@@ -188,10 +196,7 @@ def test_a_recorder_behind_the_bus_logs_its_whole_backlog_at_the_stop(tmp_path: 
     n_bursts, per_burst = 25_000, 8  # 200,000 frames: seconds of draining on a 2-core VM
     try:
         proc.send_signal(signal.SIGSTOP)
-        with open_bus(spec) as bus:
-            assert isinstance(bus, LoopbackBus)
-            for b in range(n_bursts):
-                bus.send_many([numbered(b * per_burst + i) for i in range(per_burst)])
+        send_bursts(spec, n_bursts, per_burst)
         proc.send_signal(signal.SIGCONT)
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=60)

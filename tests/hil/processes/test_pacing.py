@@ -8,20 +8,18 @@ import signal
 import subprocess
 import sys
 import time
-import uuid
 from pathlib import Path
 
 import can
 
-from drives.trace import parse_frame, sdo_download
+from drives.trace import parse_frame
 from hil.core.config import load_scenario
 from hil.processes.emulator import Emulator
 from hil.processes.pacing import HIGH_WATER, LOW_WATER, MAX_WAIT_S, PaceFlag, behind
 from hil.results.rundir import sidecar_path
-from hil.transport.bus import open_bus
-from hil.transport.loopback import LoopbackBus
+from hil.testing import released_lockstep_emulator
 
-from .test_frames_recorder import fresh_spec, numbered, wait_for
+from .test_frames_recorder import fresh_spec, send_bursts, wait_for
 
 REPO = Path(__file__).resolve().parents[3]
 
@@ -88,10 +86,7 @@ def test_the_recorder_says_it_is_behind_and_then_caught_up(tmp_path: Path) -> No
         flag = PaceFlag(pace, create=False)  # created before the recorder was ready
         assert not flag.behind
         proc.send_signal(signal.SIGSTOP)
-        with open_bus(spec) as bus:
-            assert isinstance(bus, LoopbackBus)
-            for b in range(n_bursts):
-                bus.send_many([numbered(b * per_burst + i) for i in range(per_burst)])
+        send_bursts(spec, n_bursts, per_burst)
         proc.send_signal(signal.SIGCONT)
         deadline = time.monotonic() + 30.0
         while time.monotonic() < deadline and not (True in seen and seen[-1] is False):
@@ -114,22 +109,10 @@ def test_the_recorder_says_it_is_behind_and_then_caught_up(tmp_path: Path) -> No
 
 
 def _lockstep_emulator() -> tuple[Emulator, can.BusABC]:
-    """A lockstep emulator of the motor step on a virtual bus, its drive enabled in CST, and
-    the bus the master's frames go on."""
-    variant = load_scenario(REPO / "scenarios" / "motor_step.toml").variants[0]
-    channel = f"pace-{uuid.uuid4().hex}"
-    dev = can.Bus(interface="virtual", channel=channel)
-    master = can.Bus(interface="virtual", channel=channel)
-    emu = Emulator(variant, dev, "lockstep")
-    for node in emu.nodes:
-        node.tick(0.0)
-    for node_id in emu.ids.drives:
-        for index, value, size in ((0x6060, 10, 1), (0x6040, 6, 2), (0x6040, 15, 2)):
-            emu.serve(parse_frame(sdo_download(node_id, index, 0, value, size)))
-    emu.serve(parse_frame("000#0100"))
-    while master.recv(0.0) is not None:
-        pass
-    return emu, master
+    """A lockstep emulator of the motor step, released by its next SYNC, and the master's bus."""
+    return released_lockstep_emulator(
+        load_scenario(REPO / "scenarios" / "motor_step.toml").variants[0]
+    )
 
 
 def _cycles(emu: Emulator, master: can.BusABC, n: int) -> list[tuple[int, bytes]]:
