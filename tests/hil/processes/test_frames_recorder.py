@@ -50,11 +50,12 @@ def wait_for(predicate: object, timeout: float, what: str) -> None:
         time.sleep(0.01)
 
 
-def start_recorder(spec: BusSpec, log: Path, ready: Path) -> subprocess.Popen[str]:
+def start_recorder(spec: BusSpec, log: Path, ready: Path, *extra: str) -> subprocess.Popen[str]:
+    """``hil record`` on ``spec`` into ``log`` (and ``extra`` arguments), once it is ready."""
     proc = subprocess.Popen(
         [
             *(sys.executable, "-m", "hil", "record"),
-            *("--bus", str(spec), "--out", str(log), "--ready-file", str(ready)),
+            *("--bus", str(spec), "--out", str(log), "--ready-file", str(ready), *extra),
         ],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,

@@ -19,7 +19,7 @@ from hil.processes.pacing import HIGH_WATER, LOW_WATER, MAX_WAIT_S, PaceFlag, be
 from hil.results.rundir import sidecar_path
 from hil.testing import released_lockstep_emulator
 
-from .test_frames_recorder import fresh_spec, send_bursts, wait_for
+from .test_frames_recorder import fresh_spec, send_bursts, start_recorder
 
 REPO = Path(__file__).resolve().parents[3]
 
@@ -69,20 +69,11 @@ def test_the_recorder_says_it_is_behind_and_then_caught_up(tmp_path: Path) -> No
     read them, and logs every frame."""
     spec = fresh_spec()
     log, ready, pace = tmp_path / "frames.blf", tmp_path / "ready.json", tmp_path / ".pace"
-    proc = subprocess.Popen(
-        [
-            *(sys.executable, "-m", "hil", "record", "--bus", str(spec), "--out", str(log)),
-            *("--ready-file", str(ready), "--pace-file", str(pace)),
-            *("--receive-buffer", str(4 << 20)),  # 8 MiB once the kernel doubled it
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    # 8 MiB of receive buffer once the kernel doubled it
+    proc = start_recorder(spec, log, ready, "--pace-file", str(pace), "--receive-buffer", "4194304")
     n_bursts, per_burst = 3_000, 8  # some 4 MB of the kernel's accounting
     seen: list[bool] = []
     try:
-        wait_for(lambda: ready.exists() or proc.poll() is not None, 20.0, "the ready file")
         flag = PaceFlag(pace, create=False)  # created before the recorder was ready
         assert not flag.behind
         proc.send_signal(signal.SIGSTOP)
