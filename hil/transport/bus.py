@@ -270,26 +270,28 @@ def local_frames_are_rx(spec: BusSpec) -> bool:
     return spec.interface != "socketcan"
 
 
+def _open_socket(bus: can.BusABC) -> socket.socket | None:
+    """The kernel socket of a python-can bus that has one (SocketCAN's ``socket``), still open."""
+    sock = getattr(bus, "socket", None)
+    return sock if isinstance(sock, socket.socket) and sock.fileno() >= 0 else None
+
+
 def bus_backlog(bus: can.BusABC) -> tuple[int, int] | None:
     """What waits in ``bus``'s socket to be read and what the socket may hold, bytes (the
     kernel's accounting: :func:`~hil.transport.loopback.read_socket_backlog`), or None where
     unknown (not a socket the kernel accounts)."""
     if isinstance(bus, LoopbackBus):
         return bus.backlog
-    sock = getattr(bus, "socket", None)
-    if isinstance(sock, socket.socket) and sock.fileno() >= 0:
-        return read_socket_backlog(sock)
-    return None
+    sock = _open_socket(bus)
+    return None if sock is None else read_socket_backlog(sock)
 
 
 def bus_kernel_drops(bus: can.BusABC) -> int | None:
     """Frames the kernel dropped on ``bus``'s socket (receive buffer full), or None if unknown."""
     if isinstance(bus, LoopbackBus):
         return bus.kernel_drops
-    sock = getattr(bus, "socket", None)
-    if isinstance(sock, socket.socket) and sock.fileno() >= 0:
-        return read_socket_drops(sock)
-    return None
+    sock = _open_socket(bus)
+    return None if sock is None else read_socket_drops(sock)
 
 
 @dataclass(frozen=True)

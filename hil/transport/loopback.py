@@ -184,32 +184,33 @@ def set_receive_buffer(sock: socket.socket, size: int) -> int:
     return int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
 
 
-def read_socket_drops(sock: socket.socket) -> int | None:
-    """The kernel's count of datagrams/frames dropped on ``sock`` (``SO_MEMINFO``), or None.
-
-    Works for UDP and SocketCAN raw sockets alike (the counter ``SO_RXQ_OVFL`` reports in-band);
-    None where the kernel does not offer ``SO_MEMINFO`` with its drop count.
-    """
+def _meminfo(sock: socket.socket) -> tuple[int, ...] | None:
+    """The kernel's ``SO_MEMINFO`` counters of ``sock`` (``SK_MEMINFO_*`` order, through the
+    drop count), or None where it does not offer them."""
     try:
         raw = sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, 4 * (_SK_MEMINFO_DROPS + 1))
     except OSError:
         return None
     if len(raw) < 4 * (_SK_MEMINFO_DROPS + 1):
         return None
-    return int(struct.unpack_from("I", raw, 4 * _SK_MEMINFO_DROPS)[0])
+    return struct.unpack_from(f"{_SK_MEMINFO_DROPS + 1}I", raw)
+
+
+def read_socket_drops(sock: socket.socket) -> int | None:
+    """The kernel's count of datagrams/frames dropped on ``sock`` (``SO_MEMINFO``), or None.
+
+    Works for UDP and SocketCAN raw sockets alike (the counter ``SO_RXQ_OVFL`` reports in-band);
+    None where the kernel does not offer ``SO_MEMINFO`` with its drop count.
+    """
+    info = _meminfo(sock)
+    return None if info is None else int(info[_SK_MEMINFO_DROPS])
 
 
 def read_socket_backlog(sock: socket.socket) -> tuple[int, int] | None:
     """What waits in ``sock``'s receive queue and what it may hold, bytes (``SO_MEMINFO``: the
     kernel's accounting of the queued buffers, not their payload), or None where unknown."""
-    try:
-        raw = sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, 4 * (_SK_MEMINFO_DROPS + 1))
-    except OSError:
-        return None
-    if len(raw) < 8:
-        return None
-    queued, capacity = struct.unpack_from("II", raw, 0)  # SK_MEMINFO_RMEM_ALLOC, _RCVBUF
-    return int(queued), int(capacity)
+    info = _meminfo(sock)
+    return None if info is None else (int(info[0]), int(info[1]))  # RMEM_ALLOC, RCVBUF
 
 
 def open_loopback_socket(address: ChannelAddress, receive_buffer: int) -> socket.socket:
