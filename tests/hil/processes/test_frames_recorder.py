@@ -42,6 +42,21 @@ def send_bursts(spec: BusSpec, n_bursts: int, per_burst: int) -> None:
             bus.send_many([numbered(b * per_burst + i) for i in range(per_burst)])
 
 
+def stop_recorder(
+    proc: subprocess.Popen[str], sig: signal.Signals = signal.SIGTERM, timeout: float = 60.0
+) -> tuple[str, str]:
+    """``sig`` to the recorder, then its output once it exited."""
+    proc.send_signal(sig)
+    return proc.communicate(timeout=timeout)
+
+
+def kill_if_running(proc: subprocess.Popen[str]) -> None:
+    """A test's last word on its recorder: killed (and reaped) where it still runs."""
+    if proc.poll() is None:
+        proc.kill()
+        proc.communicate()
+
+
 def wait_for(predicate: object, timeout: float, what: str) -> None:
     deadline = time.monotonic() + timeout
     while not predicate():  # type: ignore[operator]
@@ -67,8 +82,7 @@ def start_recorder(spec: BusSpec, log: Path, ready: Path, *extra: str) -> subpro
             lambda: ready.exists() or proc.poll() is not None, 20.0, "the recorder's ready file"
         )
     except AssertionError:
-        proc.kill()
-        proc.communicate()
+        kill_if_running(proc)
         raise
     assert proc.poll() is None, proc.communicate()
     return proc
@@ -126,12 +140,9 @@ def test_hil_record_logs_every_frame_and_stops_cleanly(
                 bus.send(msg)
             wall1, mono1 = time.time(), time.monotonic()
         time.sleep(0.3)
-        proc.send_signal(sig)
-        out, err = proc.communicate(timeout=10)
+        out, err = stop_recorder(proc, sig, timeout=10)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
+        kill_if_running(proc)
     assert proc.returncode == 0, err
     assert "ready, listening on" in out
     assert f"{len(sent)} frames" in out
@@ -173,9 +184,7 @@ def test_sigkilled_recorder_leaves_a_readable_log(tmp_path: Path, suffix: str) -
                     proc.send_signal(signal.SIGKILL)
         proc.communicate(timeout=10)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
+        kill_if_running(proc)
     assert proc.returncode == -signal.SIGKILL
     logged = read_log(log)  # must not raise
     counters = [int.from_bytes(m.data, "big") for m in logged]
@@ -199,12 +208,9 @@ def test_a_recorder_behind_the_bus_logs_its_whole_backlog_at_the_stop(tmp_path: 
         proc.send_signal(signal.SIGSTOP)
         send_bursts(spec, n_bursts, per_burst)
         proc.send_signal(signal.SIGCONT)
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=60)
+        _, err = stop_recorder(proc)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
+        kill_if_running(proc)
     assert proc.returncode == 0, err
     summary = json.loads(sidecar_path(log).read_text())
     assert summary["complete"] is True, summary

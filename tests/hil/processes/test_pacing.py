@@ -19,7 +19,13 @@ from hil.processes.pacing import HIGH_WATER, LOW_WATER, MAX_WAIT_S, PaceFlag, be
 from hil.results.rundir import sidecar_path
 from hil.testing import released_lockstep_emulator
 
-from .test_frames_recorder import fresh_spec, send_bursts, start_recorder
+from .test_frames_recorder import (
+    fresh_spec,
+    kill_if_running,
+    send_bursts,
+    start_recorder,
+    stop_recorder,
+)
 
 REPO = Path(__file__).resolve().parents[3]
 
@@ -85,12 +91,9 @@ def test_the_recorder_says_it_is_behind_and_then_caught_up(tmp_path: Path) -> No
             if not seen or seen[-1] != now:
                 seen.append(now)
             time.sleep(0.0005)
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=60)
+        _, err = stop_recorder(proc)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
+        kill_if_running(proc)
     assert True in seen, seen  # behind once it ran again with its socket that full
     assert seen[-1] is False, seen  # and caught up
     assert proc.returncode == 0, err
