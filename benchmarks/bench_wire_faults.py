@@ -102,15 +102,14 @@ def _emulator_cycle(scenario: Path, plans: dict[str, str | None], cycles: int) -
     :data:`ROUNDS` rounds of the median cycle of each round, the variants interleaved in every
     round."""
     import dataclasses
-    import uuid
 
     import can
     import tomllib
 
-    from drives.trace import parse_frame, sdo_download
+    from drives.trace import parse_frame
     from hil.core.config import load_scenario
     from hil.core.faults import parse_faults
-    from hil.processes.emulator import Emulator
+    from hil.testing import released_lockstep_emulator
 
     base = load_scenario(scenario).variants[0]
     buses: list[can.BusABC] = []
@@ -120,17 +119,9 @@ def _emulator_cycle(scenario: Path, plans: dict[str, str | None], cycles: int) -
         if plan:
             faults, problems = parse_faults(tomllib.loads(plan)["faults"], "plan", scenario.stem)
             assert not problems, problems
-        channel = f"bench-{uuid.uuid4().hex}"
-        dev = can.Bus(interface="virtual", channel=channel)
-        master = can.Bus(interface="virtual", channel=channel)
-        buses.extend((dev, master))
-        emu = Emulator(dataclasses.replace(base, faults=faults), dev, "lockstep")
-        for node in emu.nodes:
-            node.tick(0.0)
-        for node_id in emu.ids.drives:  # enabled, OPERATIONAL: the plant is released
-            for index, value, size in ((0x6060, 10, 1), (0x6040, 6, 2), (0x6040, 15, 2)):
-                emu.serve(parse_frame(sdo_download(node_id, index, 0, value, size)))
-        emu.serve(parse_frame("000#0100"))
+        # the next SYNC releases the plant
+        emu, master = released_lockstep_emulator(dataclasses.replace(base, faults=faults))
+        buses.extend((emu.bus, master))
         sync = parse_frame("080#")
         rpdos = [parse_frame(f"{0x200 + n:03X}#0F000000") for n in emu.ids.drives]
 
